@@ -124,8 +124,8 @@ class ByteFramer:
     """Base class of the binary parsers: buffering, sync scan, resync and byte accounting.
 
     Subclasses implement ``_find_sync(buf, start) -> int`` (index of the next possible frame
-    start, or -1) and ``_try_frame(buf, pos, out) -> int`` (frame length consumed, NEED_MORE, or
-    REJECT after counting the reason). ``sync_keep`` is how many trailing bytes may be the start
+    start, or -1) and ``_try_frame(buf, pos, out) -> int`` (frame length consumed, or a tuple
+    (bytes consumed, frames) for a run of frames, NEED_MORE, or REJECT after counting the reason). ``sync_keep`` is how many trailing bytes may be the start
     of a sync pattern and must be kept when no sync is found.
     """
 
@@ -163,8 +163,8 @@ class ByteFramer:
         self.counters["discarded_bytes"] += n
         self._lost = True
 
-    def _accept(self, n: int) -> None:
-        self.counters["frames"] += 1
+    def _accept(self, n: int, frames: int = 1) -> None:
+        self.counters["frames"] += frames
         self.counters["frame_bytes"] += n
         if self._lost:
             self.counters["resyncs"] += 1
@@ -194,6 +194,8 @@ class ByteFramer:
                 self._discard(1)
                 pos += 1
                 continue
-            self._accept(result)
-            pos += result
+            # A subclass may accept a run of frames at once: (bytes consumed, frame count).
+            consumed, frames = result if isinstance(result, tuple) else (result, 1)
+            self._accept(consumed, frames)
+            pos += consumed
         return pos

@@ -16,7 +16,8 @@ class ImuSample:
 
     t_sensor: float                      # s, device clock, unwrapped, monotonic
     dtheta_s: tuple[float, float, float]  # rad, angular increment, sensor frame
-    dv_s: tuple[float, float, float]      # m/s, velocity increment, sensor frame
+    dv_s: tuple[float, float, float] | None  # m/s, velocity increment, sensor frame; None
+                                          # when the datagram carries no accelerometer
     dt: float                             # s, nominal sample interval
     t_host_ns: int | None = None          # CLOCK_REALTIME ns of arrival minus latency
     counter: int | None = None            # raw device counter, if any
@@ -25,6 +26,7 @@ class ImuSample:
     converted_from_rate: bool = False     # True when the device sent rates, not increments
     flags: tuple[str, ...] = ()           # named status bits that are set
     temperature_c: float | None = None
+    extra: dict = field(default_factory=dict)  # anything else decoded (inclinometer, raw status)
 
 
 @dataclass(slots=True)
