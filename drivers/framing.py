@@ -153,11 +153,16 @@ class ByteFramer:
         return out
 
     def flush(self) -> list:
-        """End of stream: count what is left as discarded bytes."""
-        if self._buf:
-            self._discard(len(self._buf))
-            self._buf.clear()
-        return []
+        """End of stream: a candidate that cannot complete is a framing error; the bytes after
+        it are scanned again (they may hold whole frames that a false sync was waiting over)."""
+        out: list = []
+        self._scan(self._buf, 0, out, final=True)
+        self._buf.clear()
+        return self._finish(out)
+
+    def _finish(self, out: list) -> list:
+        """Hook: turn what ``_try_frame`` collected into samples (default: already samples)."""
+        return out
 
     def _discard(self, n: int) -> None:
         self.counters["discarded_bytes"] += n
@@ -170,12 +175,12 @@ class ByteFramer:
             self.counters["resyncs"] += 1
             self._lost = False
 
-    def _scan(self, buf: bytearray, pos: int, out: list) -> int:
+    def _scan(self, buf: bytearray, pos: int, out: list, final: bool = False) -> int:
         n = len(buf)
         while pos < n:
             start = self._find_sync(buf, pos)
             if start < 0:
-                keep_from = max(pos, n - self.sync_keep)
+                keep_from = n if final else max(pos, n - self.sync_keep)
                 if keep_from > pos:
                     self._discard(keep_from - pos)
                 return keep_from
@@ -184,7 +189,7 @@ class ByteFramer:
                 pos = start
             result = self._try_frame(buf, pos, out)
             if result == NEED_MORE:
-                if n - pos > self.max_buffer:
+                if final or n - pos > self.max_buffer:
                     self.counters["framing_errors"] += 1
                     self._discard(1)
                     pos += 1

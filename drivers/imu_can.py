@@ -210,9 +210,11 @@ class ImuCanParser(ByteFramer):
             out.append(self._sample(counter, parts, timestamp))
 
     def flush(self) -> list:
+        """End of stream: remaining records are parsed, sets still open count as incomplete."""
+        out = super().flush()
         self.counters["incomplete_sets"] += len(self._pending)
         self._pending.clear()
-        return super().flush()
+        return out
 
     def _sample(self, counter: int, parts: dict, timestamp) -> ImuSample:
         values: dict = {}

@@ -185,6 +185,9 @@ class Stim300Parser(ByteFramer):
     def feed(self, data: bytes) -> list[ImuSample]:
         return self.to_samples(self.feed_arrays(data))
 
+    def _finish(self, out: list) -> list[ImuSample]:
+        return self.to_samples(self._decode(out))
+
     def _decode(self, chunks: list[bytes]) -> dict[str, np.ndarray]:
         lay = self.layout
         rows = np.frombuffer(b"".join(chunks), np.uint8).reshape(-1, lay.length)
