@@ -23,7 +23,7 @@ import re
 import struct
 from collections import deque
 
-from .framing import ByteFramer, NEED_MORE, REJECT
+from .framing import ByteFramer, NEED_MORE, REJECT, SequenceTracker
 from .octans_nmea import status_flags
 from .samples import AttitudeSample
 
@@ -209,6 +209,7 @@ class OctansStdbinParser(ByteFramer):
         super().__init__("answers", "unknown_blocks", "bad_version", "bad_size")
         self.product = product
         self.answers: deque[bytes] = deque(maxlen=16)
+        self._seq = SequenceTracker(1 << 32, self.counters)
 
     def _find_sync(self, buf: bytearray, start: int) -> int:
         m = _SYNC.search(buf, start)
@@ -274,6 +275,7 @@ class OctansStdbinParser(ByteFramer):
         return header["header_size"] + sum(sizes) + 4
 
     def _sample(self, header: dict, blocks: dict) -> AttitudeSample:
+        self._seq.update(header["counter"])
         sample = AttitudeSample(t_sensor=header["validity_time_100us"] * 1e-4,
                                 extra={"header": header, **blocks})
         flags: list[str] = []
