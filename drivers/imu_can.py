@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from pathlib import Path
 
 import cantools
@@ -94,6 +94,7 @@ class ImuCanParser(ByteFramer):
         self.max_pending = max_pending
         self._resolve_map()
         self._pending: OrderedDict[int, dict[int, dict]] = OrderedDict()
+        self._done: deque[int] = deque(maxlen=max_pending)   # recently completed counters
         self._seq = SequenceTracker(self.counter_modulus, self.counters)
         self._time = SequenceTracker(1 << 32, {"sequence_gaps": 0, "missing_frames": 0})
 
@@ -196,6 +197,10 @@ class ImuCanParser(ByteFramer):
             return
         c["frames"] += 1
         counter = int(values[self.map["counter"]])
+        if counter in self._done:
+            # A late copy of a part of a set already emitted: must not open a stray set.
+            c["duplicate_parts"] += 1
+            return
         parts = self._pending.get(counter)
         if parts is None:
             parts = self._pending[counter] = {}
@@ -207,6 +212,7 @@ class ImuCanParser(ByteFramer):
         parts[arb] = values
         if len(parts) == len(self.parts):
             del self._pending[counter]
+            self._done.append(counter)
             out.append(self._sample(counter, parts, timestamp))
 
     def flush(self) -> list:
