@@ -63,11 +63,11 @@ def can_frame_kwargs(rng: random.Random, i: int) -> dict:
 @pytest.fixture
 def mixed_records():
     """(kind, args) in a shuffled-time order: serial reads of 1..300 bytes on two devices,
-    CAN frames with every flag combination. Log times are unique."""
+    CAN frames with every flag combination. Neighbours are often out of time order."""
     rng = random.Random(4)
     items = []
     for i in range(600):
-        t = T0 + i * 1_000_000 + rng.randrange(-400_000, 400_000)
+        t = T0 + i * 1_000_000 + rng.randrange(-1_500_000, 1_500_000)
         if i % 3 == 0:
             items.append(("can", dict(device="canimu", driver="imu-can", log_time_ns=t,
                                       **can_frame_kwargs(rng, i // 3))))

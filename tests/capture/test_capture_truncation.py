@@ -136,3 +136,22 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     assert len(times) > 1000
     assert times == sorted(times)
     assert killed_at - times[-1] < 1_000_000_000  # the loss is under one second
+    assert max(b - a for a, b in zip(times, times[1:])) < 100_000_000  # and only at the end
+
+
+def test_streaming_fallback_gives_what_the_indexed_reader_gives(tmp_path, mixed_records):
+    # Jittered log times across devices: the fallback must sort like the indexed reader.
+    path = tmp_path / "run.mcap"
+    with CaptureWriter(path, "", chunk_bytes=2000) as writer:
+        for kind, args in mixed_records:
+            (writer.add_serial if kind == "serial" else writer.add_can)(**args)
+    indexed = list(read_capture(path).records())
+    data = path.read_bytes()
+    # Footer: opcode, length, summary_start (u64), summary_offset_start, crc; then the magic.
+    footer_summary_start = int.from_bytes(data[-8 - 20:-8 - 12], "little")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:footer_summary_start])  # every chunk kept, summary gone
+    capture = read_capture(cut)
+    assert capture.truncated
+    assert list(capture.records()) == indexed
+    assert [r.log_time_ns for r in indexed] != [a["log_time_ns"] for _, a in mixed_records]
