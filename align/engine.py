@@ -1,0 +1,459 @@
+"""Streaming alignment engine: IMU and reference samples in, phase and attitude estimate out.
+
+The same code serves live runs and replay. Samples are fed in time order; IMU samples are
+buffered and processed in filter steps whose boundaries are fixed on the IMU timeline
+(t0 + k * step_s), so the result depends only on the data, never on how the caller batches it.
+A reference sample is used once the IMU timeline has passed its validity time.
+
+Phases: waiting (no IMU data yet) -> coarse (inertial-frame coarse alignment, align.coarse) ->
+fine (Kalman filter, align.fine) -> aligned (the filter's own sigma below the thresholds after the
+minimum fine time) or failed (not converged within fine_s, or the mechanisation overflowed).
+A long IMU gap restarts the coarse phase; a short one is bridged. Bad samples are rejected and
+counted, never propagated.
+
+References: seed paper (Yan et al., Sensors 2017, 17(12), 2709) secs. 3-4; PSINS CAligni0 (a
+streaming coarse aligner).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import earth
+from .coarse import CoarseAligner, bias_floor_cov_n, rotation_error_cov
+from .fine import DEG, DPH, UG, FineAligner, FineConfig, RefSample
+from .navframes import make_frame
+from .rotations import (euler_from_mat, mat_from_euler, mat_from_euler_deg, mat_from_quat, quat_from_mat,
+                        skew)
+from .strapdown import Strapdown
+
+PHASES = ("waiting", "coarse", "fine", "aligned", "failed")
+HEADING_POLICIES = ("auto", "always", "never")
+
+
+@dataclass
+class EngineConfig:
+    """Site, method, durations and thresholds; angles in degrees, as configured."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float = 0.0
+    method: str = "polar"                    # polar | conventional | transversal
+    coarse_s: float = 120.0
+    fine_s: float = 480.0                    # the fine phase fails if not converged by then
+    fine_min_s: float = 30.0
+    coarse_form: str = "position"            # position | velocity (integral smoothing form)
+    imu_rate_hz: float = 200.0
+    imu_mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ref_mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    step_s: float = 1.0                      # filter step (covariance propagation and updates)
+    converge_level_deg: float = 0.015        # 1-sigma roll/pitch for 'aligned'
+    converge_heading_deg: float = 0.05       # 1-sigma heading for 'aligned'
+    heading_from_reference: str = "auto"     # auto | always | never (coarse-phase heading)
+    ref_heading_sigma_deg: float = 0.05      # what the reference's heading is worth
+    gap_bridge_s: float = 0.5                # IMU gaps up to this are bridged, longer restart
+    max_rate_dps: float = 400.0
+    max_accel_g: float = 20.0
+    fine: FineConfig = field(default_factory=FineConfig)
+
+    def validate(self):
+        checks = [
+            ("lat_deg", -90.0 <= self.lat_deg <= 90.0, "must be within [-90, 90]"),
+            ("lon_deg", -180.0 <= self.lon_deg <= 360.0, "must be within [-180, 360]"),
+            ("method", self.method in ("polar", "conventional", "transversal"), "polar | conventional | transversal"),
+            ("coarse_s", self.coarse_s >= 10.0, "must be >= 10 s"),
+            ("fine_s", self.fine_s > 0.0, "must be > 0"),
+            ("coarse_form", self.coarse_form in ("position", "velocity"), "position | velocity"),
+            ("imu_rate_hz", self.imu_rate_hz > 0.0, "must be > 0"),
+            ("step_s", 0.05 <= self.step_s <= 10.0, "must be within [0.05, 10] s"),
+            ("heading_from_reference", self.heading_from_reference in HEADING_POLICIES, "auto | always | never"),
+            ("gap_bridge_s", self.gap_bridge_s >= 0.0, "must be >= 0"),
+        ]
+        for name, ok, why in checks:
+            if not ok:
+                raise ValueError(f"{name}: {why}, got {getattr(self, name)!r}")
+
+
+@dataclass
+class AlignState:
+    """A snapshot of the engine: the polar.align.state/1 payload plus extensions."""
+
+    phase: str
+    method: str
+    imu_time_ns: int | None
+    elapsed_s: float
+    lat_deg: float
+    lon_deg: float
+    grid_angle_deg: float
+    q_b_to_G: list | None = None
+    q_b_to_e: list | None = None
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
+    heading_grid_deg: float | None = None
+    heading_true_deg: float | None = None
+    sigma_deg: dict = field(default_factory=lambda: {"roll": None, "pitch": None, "heading": None})
+    gyro_bias_dph: list | None = None
+    accel_bias_ug: list | None = None
+    converged: bool = False
+    heading_source: str | None = None       # extension: "sins" | "reference"
+    coarse_form: str | None = None          # extension
+    reason: str | None = None               # extension: why the phase is 'failed'
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _finite(x):
+    return all(math.isfinite(v) for v in x)
+
+
+class AlignmentEngine:
+    """Feed IMU and reference samples in time order; read ``state()`` at any time."""
+
+    def __init__(self, cfg: EngineConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.lat, self.lon, self.alt = cfg.lat_deg * DEG, cfg.lon_deg * DEG, cfg.alt_m
+        self.frame = make_frame(cfg.method)
+        self.mat_Ge_site = earth.mat_Ge(self.lat, self.lon)
+        self.mat_ge_site = earth.mat_ge(self.lat, self.lon)
+        self.sigma = float(earth.grid_angle(self.lat, self.lon))
+        self.mat_bs = mat_from_euler_deg(cfg.imu_mounting_deg)          # C_s^b
+        self.mat_b_ref = mat_from_euler_deg(cfg.ref_mounting_deg)       # C_dev^b
+        self.dt_nominal = 1.0 / cfg.imu_rate_hz
+        self.counters = {k: 0 for k in ("imu_samples", "imu_rejected", "imu_out_of_order", "imu_gaps_bridged",
+                                        "restarts", "ref_samples", "ref_rejected", "ref_late", "ref_gated",
+                                        "ref_used")}
+        self._last_imu_ns = None
+        self._last_ref_ns = None
+        self._refs: deque[RefSample] = deque()
+        self._recent_refs: deque[RefSample] = deque(maxlen=64)
+        self._start(None)
+
+    # ----- life cycle ------------------------------------------------------------------------
+    def _start(self, t0_ns):
+        """(Re)start the alignment with the inertial epoch at t0_ns (None: at the next sample)."""
+        self.t0_ns = t0_ns
+        self.phase = "waiting"
+        self.strap = Strapdown()
+        self.coarse = CoarseAligner(self.lat, self.lon, self.alt, form=self.cfg.coarse_form)
+        self.coarse_solution = None
+        self.fine: FineAligner | None = None
+        self.heading_source = None
+        self.reason = None
+        self.fine_start_s = None
+        self.result_state = None
+        self._pending: list[tuple] = []
+        self._pending_n = 0
+        self._processed_s = 0.0
+        self._next_boundary = self.cfg.step_s
+        self._last_step_traj = None
+
+    def restart(self):
+        """Start a new alignment from the next IMU sample (operator request)."""
+        self.counters["restarts"] += 1
+        self._refs.clear()
+        self._start(None)
+
+    # ----- input -----------------------------------------------------------------------------
+    def add_imu(self, t_ns: int, dtheta_s, dv_s) -> None:
+        """One IMU sample: sensor-frame increments over the interval ending at t_ns."""
+        self.add_imu_batch([t_ns], [dtheta_s], [dv_s])
+
+    def add_imu_batch(self, t_ns, dtheta_s, dv_s) -> None:
+        """IMU samples in time order: t_ns (n,) int ns, increments (n, 3), sensor frame.
+
+        Non-finite, out-of-range and out-of-order samples are rejected and counted; a gap up to
+        gap_bridge_s is bridged, a longer one restarts the alignment at the sample after it.
+        """
+        try:
+            t_ns = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+            th = np.asarray(dtheta_s, dtype=float).reshape(len(t_ns), 3)
+            dv = np.asarray(dv_s, dtype=float).reshape(len(t_ns), 3)
+        except (TypeError, ValueError):
+            n = len(t_ns) if hasattr(t_ns, "__len__") else 1
+            self.counters["imu_samples"] += n
+            self.counters["imu_rejected"] += n
+            return
+        self.counters["imu_samples"] += len(t_ns)
+        nominal = self.dt_nominal
+        with np.errstate(invalid="ignore"):
+            ok = (np.isfinite(th).all(axis=1) & np.isfinite(dv).all(axis=1)
+                  & (np.linalg.norm(th, axis=1) <= self.cfg.max_rate_dps * DEG * nominal)
+                  & (np.linalg.norm(dv, axis=1) <= self.cfg.max_accel_g * earth.G0 * nominal))
+        self.counters["imu_rejected"] += int(np.sum(~ok))
+        t_ns, th, dv = t_ns[ok], th[ok], dv[ok]
+        last = np.iinfo(np.int64).min if self._last_imu_ns is None else self._last_imu_ns
+        earlier_max = np.maximum.accumulate(np.concatenate([[last], t_ns[:-1]])) if len(t_ns) else t_ns
+        in_order = t_ns > earlier_max
+        self.counters["imu_out_of_order"] += int(np.sum(~in_order))
+        t_ns, th, dv = t_ns[in_order], th[in_order], dv[in_order]
+        while len(t_ns):
+            t_ns, th, dv = self._accept_run(t_ns, th, dv)
+
+    def _accept_run(self, t_ns, th, dv):
+        """Accept samples up to the first long gap; return the samples from the gap on."""
+        nominal = self.dt_nominal
+        prev = np.concatenate([[t_ns[0] - int(round(nominal * 1e9)) if self._last_imu_ns is None
+                                else self._last_imu_ns], t_ns[:-1]])
+        dt = (t_ns - prev) * 1e-9
+        long_gap = np.nonzero(dt > max(self.cfg.gap_bridge_s, 1.5 * nominal))[0]
+        if len(long_gap) and long_gap[0] == 0 and self._last_imu_ns is not None:
+            self.counters["restarts"] += 1
+            self._start(None)
+            self._last_imu_ns = None
+            return t_ns, th, dv
+        cut = long_gap[0] if len(long_gap) else len(t_ns)
+        t_ns, th, dv, dt, rest = t_ns[:cut], th[:cut], dv[:cut], dt[:cut], (t_ns[cut:], th[cut:], dv[cut:])
+        gap = dt > 1.5 * nominal
+        if np.any(gap):
+            # The lost samples are unknown: assume the rate of the sample after the gap held.
+            self.counters["imu_gaps_bridged"] += int(np.sum(gap))
+            scale = np.where(gap, dt / nominal, 1.0)[:, None]
+            th, dv = th * scale, dv * scale
+        if self.t0_ns is None:
+            self.t0_ns = int(t_ns[0]) - int(round(dt[0] * 1e9))
+        if self.phase == "waiting":
+            self.phase = "coarse"
+        self._last_imu_ns = int(t_ns[-1])
+        self._append(((t_ns - self.t0_ns) * 1e-9), dt, th, dv)
+        return rest
+
+    def _append(self, t, dt, th, dv):
+        """Queue samples, running a filter step each time the timeline passes a step boundary."""
+        while len(t):
+            if t[0] > self._next_boundary + 1e-9:
+                self._process_step()
+                continue
+            k = int(np.searchsorted(t, self._next_boundary + 1e-9, side="right"))
+            self._pending.append((t[:k], dt[:k], th[:k], dv[:k]))
+            self._pending_n += k
+            t, dt, th, dv = t[k:], dt[k:], th[k:], dv[k:]
+
+    def add_reference(self, t_ns: int, roll_deg, pitch_deg, heading_true_deg=None, speed_vessel_mps=None) -> None:
+        """An attitude-reference sample valid at t_ns (latency removed), our signs."""
+        self.counters["ref_samples"] += 1
+        t_ns = int(t_ns)
+        angles = [roll_deg, pitch_deg] + ([] if heading_true_deg is None else [heading_true_deg])
+        if any(a is None for a in (roll_deg, pitch_deg)) or not _finite(angles) \
+                or abs(roll_deg) > 180.0 or abs(pitch_deg) > 90.0 \
+                or (heading_true_deg is not None and not -360.0 <= heading_true_deg <= 720.0) \
+                or (speed_vessel_mps is not None and (len(speed_vessel_mps) != 3 or not _finite(speed_vessel_mps))):
+            self.counters["ref_rejected"] += 1
+            return
+        if self._last_ref_ns is not None and t_ns <= self._last_ref_ns:
+            self.counters["ref_rejected"] += 1
+            return
+        self._last_ref_ns = t_ns
+        if self.t0_ns is None:
+            return                              # nothing to compare with yet
+        t = (t_ns - self.t0_ns) * 1e-9
+        if t <= self._processed_s:
+            self.counters["ref_late"] += 1
+            return
+        mat_dev = mat_from_euler(roll_deg * DEG, pitch_deg * DEG, (heading_true_deg or 0.0) * DEG)
+        self._refs.append(RefSample(t=t, mat_gb=mat_dev @ self.mat_b_ref.T,
+                                    has_heading=heading_true_deg is not None,
+                                    speed_vessel=None if speed_vessel_mps is None else np.asarray(speed_vessel_mps, float)))
+
+    # ----- processing ------------------------------------------------------------------------
+    def _pending_arrays(self):
+        """The queued samples as arrays, rotated from the sensor into the body frame."""
+        t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
+        return t, dt, th @ self.mat_bs.T, dv @ self.mat_bs.T
+
+    def _take_pending(self):
+        out = self._pending_arrays()
+        self._pending, self._pending_n = [], 0
+        return out
+
+    def _refs_until(self, t_end):
+        out = []
+        while self._refs and self._refs[0].t <= t_end + 1e-9:
+            out.append(self._refs.popleft())
+        return out
+
+    def _process_step(self):
+        boundary = self._next_boundary
+        self._next_boundary += self.cfg.step_s
+        if not self._pending:
+            return
+        t, dt, th, dv = self._take_pending()
+        refs = self._refs_until(boundary)
+        self._recent_refs.extend(refs)
+        if self.phase == "coarse":
+            self._coarse_step(t, dt, th, dv, refs)
+        elif self.phase in ("fine", "aligned"):
+            self._fine_step(t, dt, th, dv, refs)
+        self._processed_s = float(t[-1])
+
+    def _coarse_step(self, t, dt, th, dv, refs):
+        q, dv_b0 = self.strap.process(th, dv)
+        self.coarse.add(dt, dv_b0)
+        self._last_step_traj = (t, q)
+        if self.coarse.elapsed >= min(10.0, self.cfg.coarse_s):
+            self.coarse_solution = self.coarse.solve()
+        if self.coarse.elapsed >= self.cfg.coarse_s - 1e-9:
+            self._start_fine(refs)
+
+    def _coarse_cov_n(self, t_s):
+        """Coarse attitude covariance in n: the fit's own plus the bias-limited floor."""
+        sol = self.coarse_solution
+        mat_in = self.frame.mat_ne(self.lat, self.lon) @ _mat_ie(t_s)
+        fc = self.cfg.fine
+        floor = bias_floor_cov_n(self.lat, fc.gyro_bias_dph * DPH, fc.accel_bias_ug * UG)
+        return rotation_error_cov(mat_in, sol.cov_i) + floor
+
+    def _start_fine(self, refs):
+        t_s = self.coarse.elapsed
+        sol = self.coarse.solve()
+        self.coarse_solution = sol
+        self.strap.rotate_frame(quat_from_mat(sol.mat_ib0))           # b0 -> i
+        cov_n = self._coarse_cov_n(t_s)
+        self.fine = FineAligner(self.frame, self.lat, self.lon, self.alt, self.strap, t_s, cov_n, self.cfg.fine)
+        self.heading_source = "sins"
+        self._maybe_take_reference_heading(cov_n)
+        self.phase = "fine"
+        self.fine_start_s = t_s
+
+    def _maybe_take_reference_heading(self, cov_n):
+        policy = self.cfg.heading_from_reference
+        sins_sigma = math.sqrt(cov_n[2, 2])
+        want = policy == "always" or (policy == "auto" and sins_sigma > self.cfg.ref_heading_sigma_deg * DEG)
+        if not want or self._last_step_traj is None:
+            return
+        t_step, q_b0 = self._last_step_traj
+        # Only references inside the last step, where the per-sample SINS attitude is at hand.
+        refs = [r for r in self._recent_refs if r.has_heading and t_step[0] <= r.t <= t_step[-1]]
+        if not refs:
+            return
+        fine = self.fine
+        diffs = []
+        for r in refs:
+            k = int(np.argmin(np.abs(t_step - r.t)))
+            mat_nb_s = fine.mat_in(t_step[k]) @ self.coarse_solution.mat_ib0 @ mat_from_quat(q_b0[k])
+            mat_nb_r = fine._ref_mat_nb(r, mat_nb_s)
+            h_s = math.atan2(mat_nb_s[0, 1], mat_nb_s[1, 1])
+            h_r = math.atan2(mat_nb_r[0, 1], mat_nb_r[1, 1])
+            diffs.append(math.remainder(h_r - h_s, 2 * math.pi))
+        dh = float(np.median(diffs))
+        # Heading + dh is Rz(-dh) on the left in n; as a rotation vector in i for the strapdown.
+        fine.strap.correct(fine.mat_in(fine.t).T @ np.array([0.0, 0.0, -dh]))
+        fine.mat_nb = fine.mat_in(fine.t) @ mat_from_quat(fine.strap.q)
+        p = fine.p
+        p[2, :] = 0.0
+        p[:, 2] = 0.0
+        p[2, 2] = (self.cfg.ref_heading_sigma_deg * DEG) ** 2
+        self.heading_source = "reference"
+
+    def _fine_step(self, t, dt, th, dv, refs):
+        fine = self.fine
+        fine.step(t, dt, th, dv, refs)
+        self.counters["ref_gated"] = fine.counters["ref_gated"]
+        self.counters["ref_used"] = fine.counters["ref_used"]
+        if fine.failed_reason:
+            self.phase, self.reason = "failed", fine.failed_reason
+            return
+        if self.phase == "fine":
+            self._check_convergence(float(t[-1]))
+
+    def _check_convergence(self, t_s):
+        fine_elapsed = t_s - self.fine_start_s
+        sig = self._sigma_deg(self.fine.mat_nb, self.fine.attitude_cov_n(), self.fine.mat_ne)
+        ok = (sig["roll"] <= self.cfg.converge_level_deg and sig["pitch"] <= self.cfg.converge_level_deg
+              and sig["heading"] <= self.cfg.converge_heading_deg)
+        if ok and fine_elapsed >= self.cfg.fine_min_s:
+            self.phase = "aligned"
+            self.result_state = self.state()
+        elif fine_elapsed >= self.cfg.fine_s:
+            self.phase = "failed"
+            self.reason = (f"not converged after {self.cfg.fine_s:g} s of fine alignment "
+                           f"(sigma roll {sig['roll']:.4f}, pitch {sig['pitch']:.4f}, heading {sig['heading']:.4f} deg)")
+
+    # ----- output ----------------------------------------------------------------------------
+    def _sigma_deg(self, mat_nb, cov_n, mat_ne):
+        """1-sigma roll/pitch/heading (deg) from the attitude covariance in n, via the Euler Jacobian."""
+        mat_Gn = self.mat_Ge_site @ mat_ne.T
+        mat_Gb = mat_Gn @ mat_nb
+        cov_G = mat_Gn @ cov_n @ mat_Gn.T
+        base = np.array(euler_from_mat(mat_Gb))
+        jac = np.zeros((3, 3))
+        eps = 1e-7
+        for i in range(3):
+            d = np.zeros(3)
+            d[i] = eps
+            pert = np.array(euler_from_mat((np.eye(3) + skew(d)) @ mat_Gb))
+            diff = pert - base
+            diff[2] = math.remainder(diff[2], 2 * math.pi)
+            jac[:, i] = diff / eps
+        var = np.diag(jac @ cov_G @ jac.T)
+        sig = np.degrees(np.sqrt(np.maximum(var, 0.0)))
+        return {"roll": float(sig[0]), "pitch": float(sig[1]), "heading": float(min(sig[2], 180.0))}
+
+    def _current_attitude(self):
+        """(t_s, C_b^n, C_e^n, cov_n) at the newest IMU sample, or None before a coarse solution."""
+        if self.phase == "coarse" and self.coarse_solution is not None:
+            strap, t_s = self.strap, self._processed_s
+            mat_ne = self.frame.mat_ne(self.lat, self.lon)
+            mat_right = self.coarse_solution.mat_ib0
+            cov = self._coarse_cov_n(self.coarse.elapsed)
+            bias_g = np.zeros(3)
+        elif self.fine is not None and self.phase in ("fine", "aligned"):
+            strap, t_s, mat_ne = self.fine.strap, self.fine.t, self.fine.mat_ne
+            mat_right = np.eye(3)
+            cov = self.fine.attitude_cov_n()
+            bias_g = self.fine.bias_gyro
+        else:
+            return None
+        q = strap.q
+        if self._pending:
+            # Extrapolate over the samples not yet in a filter step, without touching the state.
+            t, dt, th, dv = self._pending_arrays()
+            q = copy.deepcopy(strap).process(th - bias_g * dt[:, None], dv)[0][-1]
+            t_s = float(t[-1])
+        mat_nb = mat_ne @ _mat_ie(t_s) @ mat_right @ mat_from_quat(q)
+        return t_s, mat_nb, mat_ne, cov
+
+    def state(self) -> AlignState:
+        cfg = self.cfg
+        st = AlignState(phase=self.phase, method=cfg.method, imu_time_ns=self._last_imu_ns,
+                        elapsed_s=0.0 if self.t0_ns is None or self._last_imu_ns is None
+                        else (self._last_imu_ns - self.t0_ns) * 1e-9,
+                        lat_deg=cfg.lat_deg, lon_deg=cfg.lon_deg, grid_angle_deg=math.degrees(self.sigma),
+                        converged=self.phase == "aligned", heading_source=self.heading_source,
+                        coarse_form=cfg.coarse_form, reason=self.reason)
+        if self.phase == "failed":
+            return st
+        cur = self._current_attitude()
+        if cur is None:
+            return st
+        t_s, mat_nb, mat_ne, cov = cur
+        mat_eb = mat_ne.T @ mat_nb
+        mat_Gb = self.mat_Ge_site @ mat_eb
+        roll, pitch, hgrid = euler_from_mat(mat_Gb)
+        st.q_b_to_e = quat_from_mat(mat_eb).tolist()
+        st.q_b_to_G = quat_from_mat(mat_Gb).tolist()
+        st.roll_deg, st.pitch_deg = math.degrees(roll), math.degrees(pitch)
+        st.heading_grid_deg = math.degrees(hgrid)
+        if abs(cfg.lat_deg) <= 89.999:
+            st.heading_true_deg = math.degrees(euler_from_mat(self.mat_ge_site @ mat_eb)[2])
+        st.sigma_deg = self._sigma_deg(mat_nb, cov, mat_ne)
+        if self.fine is not None and self.phase in ("fine", "aligned"):
+            st.gyro_bias_dph = (self.fine.bias_gyro / DPH).tolist()
+            st.accel_bias_ug = (self.fine.bias_accel / UG).tolist()
+        return st
+
+    def flush(self) -> None:
+        """Process every buffered sample now (end of a replay or a test)."""
+        if self._pending:
+            self._process_step()
+
+
+def _mat_ie(t_s):
+    """C_i^e at t_s after the inertial epoch."""
+    c, s = math.cos(earth.RATE * t_s), math.sin(earth.RATE * t_s)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
