@@ -405,7 +405,8 @@ class CaptureWriter:
             now = time.monotonic()
             if now - self._synced_at >= self._flush_s:
                 self._sync()
-            if self._rotation_due(now):
+            more = self._queue or not stopping  # no empty last piece at close
+            if more and self._rotation_due(now):
                 self._rotate()
             if stopping and not self._queue:
                 return

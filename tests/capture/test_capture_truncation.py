@@ -38,7 +38,14 @@ def chunked_capture(tmp_path_factory):
         ends.append((c.chunk_start_offset + c.chunk_length,
                      sum(1 for r in records if r.log_time_ns <= c.message_end_time)))
     assert len(ends) > 40
-    return path, path.read_bytes(), records, ends
+    return Chunked((path, path.read_bytes(), records, ends))
+
+
+class Chunked(tuple):
+    """The fixture's value, with a short repr (hypothesis prints it on failure)."""
+
+    def __repr__(self):
+        return f"<capture of {len(self[2])} records, {len(self[1])} bytes>"
 
 
 def expected_count(ends, offset):
