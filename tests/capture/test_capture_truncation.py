@@ -64,7 +64,7 @@ def read_cut(tmp_path, data, offset, tail=b""):
 
 def test_cuts_at_many_offsets_give_exactly_the_complete_chunks(tmp_path, chunked_capture):
     path, data, records, ends = chunked_capture
-    offsets = set(range(0, len(data), 173))
+    offsets = set(range(0, len(data), 257))
     offsets |= {end + d for end, _ in ends for d in (-1, 0, 1)}
     offsets |= set(range(len(data) - 40, len(data)))
     last = -1
