@@ -16,9 +16,8 @@ Wahba's problem over all samples of the smoothed integrals with those nuisance t
 out (a constant for V; a constant and a ramp for P): H = sum r~ b~^T with r~, b~ the residuals of a
 least-squares fit of the nuisance basis, then C = U diag(1, 1, det) V^T (Markley's SVD).
 
-The covariance is the Wahba least-squares covariance from the fit residuals, inflated for their
-time correlation, plus the bias-limited floors (alignment-math.md 6):
-level nabla/g, heading eps_E/(w_ie cos L) + nabla_E tan L/g.
+The covariance comes from the sensor error model (``coarse_cov_n``): the bias-limited floors of
+alignment-math.md 6 plus the white-noise terms, with the estimator's measured efficiency.
 
 References: Qin Y. et al., "A clever way of SINS coarse alignment despite rocking ship",
 J. NWPU 23(5), 2005; Silson, "Coarse alignment of a ship's strapdown inertial attitude reference
@@ -33,7 +32,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import earth
-from .rotations import skew
 
 FORMS = ("velocity", "position")
 
@@ -65,8 +63,8 @@ def reference_integrals(t, lat, lon, alt=0.0):
 @dataclass
 class CoarseResult:
     mat_ib0: np.ndarray        # C_b0^i
-    cov_i: np.ndarray          # 3x3 covariance of the attitude error of C_b0^i, in i (rad^2)
     residual_rms: float        # of the fitted integral (m/s or m)
+    span_s: float              # time span of the data
     n_samples: int
     form: str
 
@@ -81,24 +79,6 @@ def _project_out(t, vectors, order):
     return vectors - basis @ coef
 
 
-def _correlation_samples(residual):
-    """Integrated autocorrelation length (in samples) of the residual series, at least 1."""
-    r = residual - residual.mean(axis=0)
-    n = len(r)
-    if n < 8:
-        return 1.0
-    var = np.sum(r * r)
-    if var <= 0:
-        return 1.0
-    tau = 1.0
-    for lag in range(1, n // 4):
-        rho = np.sum(r[lag:] * r[:-lag]) / var
-        if rho <= 0.05:
-            break
-        tau += 2.0 * rho
-    return tau
-
-
 def smooth(vectors, lengths):
     """Cascade of moving averages (lengths in samples): a low-pass that maps polynomials to
     polynomials of the same degree, so the nuisance model still holds after it."""
@@ -111,24 +91,15 @@ def smooth(vectors, lengths):
 def solve_wahba(t, ref, body, order):
     """Rotation C (body = C ref) over all samples with a nuisance polynomial removed.
 
-    Returns (C, cov_ref, residual_rms) where cov_ref is the covariance of the rotation error
-    expressed on the reference side.
+    Returns (C, residual_rms).
     """
     r = _project_out(t, ref, order)
     b = _project_out(t, body, order)
-    h = b.T @ r                                    # sum b r^T
-    u, _, vt = np.linalg.svd(h)
+    u, _, vt = np.linalg.svd(b.T @ r)              # sum b r^T
     d = np.sign(np.linalg.det(u @ vt))
     mat = u @ np.diag([1.0, 1.0, d]) @ vt          # C: ref -> body
     resid = b - r @ mat.T
-    dof = max(3 * len(t) - 3 - 3 * (order + 1), 1)
-    sigma2 = np.sum(resid * resid) / dof
-    # Wahba LS information: sum [r~ x]^T [r~ x]; residuals are time-correlated, so scale by
-    # their correlation length to count independent samples honestly.
-    info = np.einsum("ni,nj->ij", r, r)
-    info = np.trace(info) * np.eye(3) - info
-    cov = sigma2 * _correlation_samples(resid) * np.linalg.pinv(info)
-    return mat, cov, float(np.sqrt(sigma2))
+    return mat, float(np.sqrt(np.mean(np.sum(resid * resid, axis=1))))
 
 
 class CoarseAligner:
@@ -193,28 +164,39 @@ class CoarseAligner:
         if lengths:
             ref, body = smooth(ref, lengths), smooth(body, lengths)
             t = t[sum(m - 1 for m in lengths):]
-        mat_b0i, cov_ref, rms = solve_wahba(t, ref, body, order)
-        return CoarseResult(mat_ib0=mat_b0i.T, cov_i=cov_ref, residual_rms=rms, n_samples=len(t), form=form)
+        mat_b0i, rms = solve_wahba(t, ref, body, order)
+        return CoarseResult(mat_ib0=mat_b0i.T, residual_rms=rms, span_s=self._t, n_samples=len(t), form=form)
 
 
-def bias_floor_cov_n(lat, gyro_bias_sigma, accel_bias_sigma, mat_nb=None):
-    """Covariance floor (rad^2, diagonal in a local-level frame) set by sensor biases.
+# Estimator efficiency against the white-noise bounds, measured on S85 (8 seeds, 120 s):
+# ARW term 1.0x, VRW term 2.4x (the position form trades noise efficiency for sway immunity).
+K_ARW, K_VRW = 1.0, 2.5
 
-    Level: nabla/g; heading: eps/(w_ie cos L) + nabla tan L / g (alignment-math.md 6). The
-    heading term is capped at pi (no information), since it is unbounded at the pole.
+
+def coarse_cov_n(lat, span_s, gyro_bias, accel_bias, arw, vrw, alt=0.0):
+    """Covariance (rad^2, diagonal in a local-level frame: level x, y; heading z) of the coarse
+    attitude after span_s seconds, from the sensor error model (SI: rad/s, m/s^2, rad/sqrt(s),
+    m/s/sqrt(s)).
+
+    Level: nabla/g. Heading: the bias-limited eps/(w_ie cos L) + nabla tan L / g
+    (alignment-math.md 6) and the white-noise terms ARW/(w_ie cos L sqrt(T)) and
+    sqrt(12) VRW/(g w_ie cos L T^1.5) (the slope of the gravity cone measured against noise).
+    A residual-based covariance was tried and dropped: the fit residuals are dominated by the
+    accelerometer bias and the sway, not by the attitude error (it reported 35 deg at S85, 120 s).
+    The heading sigma is capped at pi: it is unbounded at the pole.
     """
+    g = earth.gravity(lat, alt)
+    w_h = earth.RATE * max(abs(np.cos(lat)), 1e-12)
+    t = max(span_s, 1.0)
+    level = np.hypot(accel_bias / g, vrw / (g * np.sqrt(t)))
+    heading = np.sqrt((gyro_bias / w_h) ** 2 + (accel_bias * abs(np.sin(lat)) * earth.RATE / (w_h * g)) ** 2
+                      + (K_ARW * arw / (w_h * np.sqrt(t))) ** 2
+                      + (K_VRW * np.sqrt(12.0) * vrw / (g * w_h * t**1.5)) ** 2)
+    return np.diag([level**2, level**2, min(heading, np.pi) ** 2])
+
+
+def heading_bound(lat, gyro_bias, accel_bias):
+    """The bias-limited self-alignment heading bound eps/(w_ie cos L) + nabla tan L / g (rad)."""
     g = earth.gravity(lat)
-    level = accel_bias_sigma / g
-    cos_l = max(abs(np.cos(lat)), 1e-12)
-    heading = gyro_bias_sigma / (earth.RATE * cos_l) + accel_bias_sigma * abs(np.sin(lat)) / (cos_l * g)
-    heading = min(heading, np.pi)
-    return np.diag([level**2, level**2, heading**2])
-
-
-def rotation_error_cov(mat_ab, cov_b):
-    """Covariance of a small-angle error expressed in frame b, re-expressed in frame a."""
-    return mat_ab @ cov_b @ mat_ab.T
-
-
-__all__ = ["CoarseAligner", "CoarseResult", "reference_integrals", "solve_wahba", "bias_floor_cov_n",
-           "rotation_error_cov", "skew"]
+    w_h = earth.RATE * max(abs(np.cos(lat)), 1e-12)
+    return min(gyro_bias / w_h + accel_bias * abs(np.sin(lat)) * earth.RATE / (w_h * g), np.pi)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import earth
-from .coarse import CoarseAligner, bias_floor_cov_n, rotation_error_cov
+from .coarse import CoarseAligner, coarse_cov_n, heading_bound
 from .fine import DEG, DPH, UG, FineAligner, FineConfig, RefSample
 from .navframes import make_frame
 from .rotations import (euler_from_mat, mat_from_euler, mat_from_euler_deg, mat_from_quat, quat_from_mat,
@@ -147,6 +147,7 @@ class AlignmentEngine:
         self.reason = None
         self.fine_start_s = None
         self.result_state = None
+        self.coarse_report = None
         self._pending: list[tuple] = []
         self._pending_n = 0
         self._processed_s = 0.0
@@ -300,13 +301,11 @@ class AlignmentEngine:
         if self.coarse.elapsed >= self.cfg.coarse_s - 1e-9:
             self._start_fine(refs)
 
-    def _coarse_cov_n(self, t_s):
-        """Coarse attitude covariance in n: the fit's own plus the bias-limited floor."""
-        sol = self.coarse_solution
-        mat_in = self.frame.mat_ne(self.lat, self.lon) @ _mat_ie(t_s)
+    def _coarse_cov_n(self, span_s):
+        """Coarse attitude covariance in n, from the configured sensor error model."""
         fc = self.cfg.fine
-        floor = bias_floor_cov_n(self.lat, fc.gyro_bias_dph * DPH, fc.accel_bias_ug * UG)
-        return rotation_error_cov(mat_in, sol.cov_i) + floor
+        return coarse_cov_n(self.lat, span_s, fc.gyro_bias_dph * DPH, fc.accel_bias_ug * UG,
+                            fc.arw_dpsh * DEG / 60.0, fc.vrw_ug_rthz * UG, self.alt)
 
     def _start_fine(self, refs):
         t_s = self.coarse.elapsed
@@ -316,9 +315,22 @@ class AlignmentEngine:
         cov_n = self._coarse_cov_n(t_s)
         self.fine = FineAligner(self.frame, self.lat, self.lon, self.alt, self.strap, t_s, cov_n, self.cfg.fine)
         self.heading_source = "sins"
+        self.coarse_report = self._coarse_report(cov_n)
         self._maybe_take_reference_heading(cov_n)
         self.phase = "fine"
         self.fine_start_s = t_s
+
+    def _coarse_report(self, cov_n):
+        """The SINS-only coarse result at hand-over, before any reference heading (diagnostics)."""
+        fine = self.fine
+        roll, pitch, hgrid = euler_from_mat(self.mat_Ge_site @ fine.mat_eb())
+        fc = self.cfg.fine
+        return {"t_s": fine.t, "roll_deg": math.degrees(roll), "pitch_deg": math.degrees(pitch),
+                "heading_grid_deg": math.degrees(hgrid),
+                "sigma_deg": self._sigma_deg(fine.mat_nb, cov_n, fine.mat_ne),
+                "heading_bound_deg": math.degrees(heading_bound(self.lat, fc.gyro_bias_dph * DPH,
+                                                                fc.accel_bias_ug * UG)),
+                "form": self.coarse_solution.form}
 
     def _maybe_take_reference_heading(self, cov_n):
         policy = self.cfg.heading_from_reference

@@ -57,8 +57,8 @@ class FineConfig:
 
     arw_dpsh: float = 0.001
     vrw_ug_rthz: float = 10.0
-    gyro_bias_dph: float = 0.02            # 1-sigma prior
-    accel_bias_ug: float = 150.0           # 1-sigma prior
+    gyro_bias_dph: float = 0.01            # 1-sigma prior (navigation grade)
+    accel_bias_ug: float = 100.0           # 1-sigma prior
     gyro_bias_walk_dph_rth: float = 0.0005  # bias random walk, deg/h/sqrt(h)
     accel_bias_walk_ug_rth: float = 1.0
     ref_noise_deg: float = 0.01            # white noise on each reference angle
@@ -149,6 +149,11 @@ class FineAligner:
     def step(self, t, dt, dtheta_b, dv_b, refs: list[RefSample]):
         """Propagate over the IMU samples (ending at times t, intervals dt), then update."""
         if self.failed_reason:
+            return
+        transport = self.frame.transport_matrix(self.mat_ne, self.alt)
+        if not np.all(np.isfinite(transport)) or np.max(np.abs(transport)) > 1.0:
+            # 1 rad/s of frame rate per m/s of velocity: only a tan L at the pole gets here.
+            self.failed_reason = f"{self.frame.name} transport rate overflowed (tan L at latitude)"
             return
         traj = self._mechanise(t, dt, dtheta_b, dv_b)
         if not all(np.all(np.isfinite(x)) for x in (traj["mat_nb"], traj["v"], self.mat_ne)):

@@ -5,8 +5,8 @@
   (the matrices are small and well scaled, so this is accurate to rounding).
 - ``update``: Joseph form with a Cholesky-based gain; returns the normalised innovation squared
   (NIS) for monitoring; P stays symmetric.
-- ``chi2_quantile``: Wilson-Hilferty approximation of the chi-square quantile (good to a few
-  tenths of a percent for the gate probabilities used here).
+- ``chi2_quantile``: exact for 1 and 2 degrees of freedom, Wilson-Hilferty above (within 1 % for
+  the gate probabilities used here).
 
 References: Van Loan, "Computing integrals involving the matrix exponential", IEEE TAC 23(3),
 1978; Bucy & Joseph, "Filtering for stochastic processes", 1968; Bar-Shalom, Li, Kirubarajan,
@@ -79,7 +79,11 @@ def update(x, p, innovation, h, r):
 
 
 def chi2_quantile(prob, dof):
-    """Chi-square quantile (Wilson-Hilferty); prob in (0, 1), dof >= 1."""
+    """Chi-square quantile; exact for 1 and 2 degrees of freedom, Wilson-Hilferty above."""
+    if dof == 1:
+        return NormalDist().inv_cdf(0.5 + 0.5 * prob) ** 2
+    if dof == 2:
+        return -2.0 * math.log(1.0 - prob)
     z = NormalDist().inv_cdf(prob)
     c = 2.0 / (9.0 * dof)
     return dof * (1.0 - c + z * math.sqrt(c)) ** 3
