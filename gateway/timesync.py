@@ -46,7 +46,7 @@ class ClockModel:
         # a completed segment with few points (cut by a gap) has an unreliable minimum
         self._min_points = max(2, int(0.25 * segment_s / nominal_dt_s)) if nominal_dt_s else 2
         self.counters = {"samples": 0, "duplicates": 0, "gaps": 0, "missing_samples": 0,
-                         "wraps_recovered": 0, "clock_jumps": 0, "clamped": 0}
+                         "wraps_recovered": 0, "clock_jumps": 0, "clamped": 0, "resets": 0}
         self._anchored = False
         self._fitted = False
         self._skew = 0.0
@@ -67,21 +67,17 @@ class ClockModel:
         self._anchored = True
 
     def _fit(self) -> None:
-        """Least squares through the minima of the completed segments (the lower envelope).
-        The segment in progress is left out: with few points its minimum is still high."""
+        """Skew from the lower convex hull of the minima of the completed segments: the hull
+        edge above their mean device time (the line under all points that is closest to them
+        on average, robust to any positive delay). The segment in progress and segments cut
+        short by a gap are left out of the slope: their minimum is not a minimum yet."""
         segs = [s for s in list(self._segments)[:-1] if s.n >= self._min_points]
-        if len(segs) < 3:
-            self._offset = min(s.d - self._skew * s.u for s in self._segments)
-            return
-        n = len(segs)
-        mu = sum(s.u for s in segs) / n
-        md = sum(s.d for s in segs) / n
-        suu = sum((s.u - mu) ** 2 for s in segs)
-        if suu <= 0.0:
-            return
-        self._fitted = True
-        self._skew = sum((s.u - mu) * (s.d - md) for s in segs) / suu
-        self._offset = md - self._skew * mu
+        if len(segs) >= 3:
+            edge = _hull_edge(segs)
+            if edge is not None:
+                self._skew = edge
+                self._fitted = True
+        self._offset = min(s.d - self._skew * s.u for s in self._segments)
 
     def _add_point(self, u: float, d: float) -> None:
         index = math.floor(u / self.segment_s)
@@ -91,8 +87,8 @@ class ClockModel:
             last.n += 1
             if d < last.d:
                 last.u, last.d = u, d
-                if len(segs) < 4:
-                    self._fit()
+            # the line stays under every point: a new lowest point lowers it at once
+            self._offset = min(self._offset, d - self._skew * u)
             return
         segs.append(_Segment(index, u, d))
         keep = max(4, int(self.window_s / self.segment_s) + 1)
@@ -106,13 +102,18 @@ class ClockModel:
 
     # ------------------------------------------------------------ unwrapping and jumps
     def _step(self, host_ns: int, device_s: float) -> float:
-        """Device-time step since the last sample, wraps and long gaps resolved by host time."""
+        """Device-time step since the last sample. A step of one period is taken as it is
+        (a burst after a reader stall must not look like lost wraps); otherwise the number
+        of whole wraps lost is how many fit into the arrival's lateness against the line."""
         du = device_s - self._raw_last
         if self.wrap_s is None:
             return du
         du %= self.wrap_s
-        elapsed = (host_ns - self._h_last) / NS / (1.0 + self._skew)
-        wraps = max(0, round((elapsed - du) / self.wrap_s))
+        dt = self.nominal_dt_s
+        if dt and abs(du - dt) < 0.5 * dt:
+            return du
+        late = (host_ns - self._h0) / NS - self._predict_s(self._u + du)
+        wraps = max(0, round(late / (self.wrap_s * (1.0 + self._skew))))
         if wraps:
             self.counters["wraps_recovered"] += wraps
         return du + wraps * self.wrap_s
@@ -131,6 +132,15 @@ class ClockModel:
             return host_ns - self._pending_since_ns > max(0.5, 10 * self.jump_s) * NS
         self._pending_since_ns = None
         return False
+
+    def reset(self) -> None:
+        """Forget the model (the link was reopened: the device may have restarted); the next
+        sample anchors a new epoch."""
+        if self._anchored:
+            self.counters["resets"] += 1
+            self.epoch += 1
+            self._last_out_ns = None
+            self._anchored = False
 
     def _reanchor(self, host_ns: int, device_s: float) -> None:
         self.counters["clock_jumps"] += 1
@@ -188,6 +198,27 @@ class ClockModel:
             "last_delay_above_model_ms": ms(self._last_residual_s),
             "mean_delay_above_model_ms": ms(self._jitter_s),
         }
+
+
+def _hull_edge(segs: list) -> float | None:
+    """Slope of the lower-convex-hull edge of (u, d) points that spans their mean u."""
+    pts = sorted((s.u, s.d) for s in segs)
+    hull: list[tuple[float, float]] = []
+    for p in pts:
+        while len(hull) >= 2 and _cross(hull[-2], hull[-1], p) <= 0.0:
+            hull.pop()
+        hull.append(p)
+    if len(hull) < 2:
+        return None
+    mean_u = sum(p[0] for p in pts) / len(pts)
+    for a, b in zip(hull, hull[1:]):
+        if b[0] >= mean_u:
+            break
+    return (b[1] - a[1]) / (b[0] - a[0]) if b[0] > a[0] else None
+
+
+def _cross(o, a, b) -> float:
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
 
 class ImuTimeline:

@@ -40,12 +40,21 @@ def test_synthetic_with_usb_grid_error_stays_within_one_poll_period():
     assert r["raw_arrival"]["p99_us"] > 5000, r
 
 
-def test_loss_of_exactly_one_wrap_is_not_a_duplicate():
+def test_loss_of_300_samples_is_recovered_from_host_time():
+    tl = ImuTimeline(200.0, 256)
+    pairs = run(tl, stream(4000, skip=range(2000, 2300)))
+    assert tl.clock.counters["missing_samples"] == 300 and tl.clock.counters["wraps_recovered"] == 1
+    assert tl.clock.counters["clock_jumps"] == 0
+    assert max(errors_us(pairs, 1500)) < 100
+
+
+def test_loss_of_exactly_one_wrap_reanchors_on_the_host_clock():
+    # 256 lost datagrams leave the counter one step on: indistinguishable, sample by sample,
+    # from a reader stall; the persistent lateness then re-anchors the timeline (0.5 s)
     tl = ImuTimeline(200.0, 256)
     pairs = run(tl, stream(4000, skip=range(2000, 2256)))
-    assert tl.clock.counters["duplicates"] == 0
-    assert tl.clock.counters["missing_samples"] == 256
-    assert max(errors_us(pairs, 1500)) < 100
+    assert tl.clock.counters["duplicates"] == 0 and tl.clock.counters["clock_jumps"] == 1
+    assert max(errors_us(pairs, 2000 + 150)) < 300
 
 
 def test_repeated_counter_is_a_duplicate():
