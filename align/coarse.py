@@ -135,9 +135,11 @@ class CoarseAligner:
         p = self._p + np.cumsum(0.5 * (v + v_prev) * dt[:, None], axis=0)
         t = self._t + np.cumsum(dt)
         keep = []
-        # Decimate at fixed times so the solution does not depend on the chunking.
-        while self._next_keep <= t[-1] + 1e-12:
-            keep.append(int(np.searchsorted(t, self._next_keep - 1e-9)))
+        # Decimate at fixed times, with half a sample of slack, so that rounding in the running
+        # time can never move a kept sample: the solution does not depend on the chunking.
+        slack = 0.5 * float(np.min(dt))
+        while self._next_keep - slack <= t[-1]:
+            keep.append(int(np.searchsorted(t, self._next_keep - slack)))
             self._next_keep += self.decimation_s
         for k in keep:
             self._rows_t.append(float(t[k]))
