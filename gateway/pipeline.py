@@ -23,7 +23,7 @@ from typing import Any, Callable
 from gateway.config import ConfigError, DeviceConfig, GatewayConfig
 from gateway.sdnotify import sd_notify, watchdog_interval_s
 from gateway.timesync import ImuTimeline, ReferenceTimeline
-from gateway.transports import DeviceTask
+from gateway.transports import DeviceTask, parse_can_records
 from gateway.zenoh_io import SCHEMA_ATTITUDE, SCHEMA_IMU, ZenohIO
 
 log = logging.getLogger(__name__)
@@ -141,6 +141,8 @@ class DeviceRunner:
             self.timeline.clock.reset()
 
     def on_data(self, data: bytes, arrival_ns: int) -> None:
+        if self.pipeline.recorder is not None:
+            self._record(data, arrival_ns)
         arrival_ns = self.pipeline.scale_time(arrival_ns)
         self._run_parser(self.parser.feed, data, arrival_ns)
         if self._idle_flush_s is not None:
@@ -149,6 +151,16 @@ class DeviceRunner:
             loop = asyncio.get_running_loop()
             self._flush_handle = loop.call_later(self._idle_flush_s, self._run_parser,
                                                  lambda _: self.parser.flush(), b"", arrival_ns)
+
+    def _record(self, data: bytes, arrival_ns: int) -> None:
+        rec, name, driver = self.pipeline.recorder, self.dev.name, self.dev.driver
+        if self.dev.transport != "can":
+            rec.add_serial(name, driver, data, arrival_ns)
+            return
+        for ident, flags, payload in parse_can_records(data):
+            rec.add_can(name, driver, ident, payload, arrival_ns, extended=bool(flags & 1),
+                        remote=bool(flags & 2), error=bool(flags & 4), fd=bool(flags & 8),
+                        brs=bool(flags & 16))
 
     def _run_parser(self, fn, data: bytes, arrival_ns: int) -> None:
         try:
@@ -305,9 +317,10 @@ class Pipeline:
     """Devices, engine thread, publications and health for one configuration."""
 
     def __init__(self, cfg: GatewayConfig, zio: ZenohIO | None, engine=None, parsers=None,
-                 openers: dict | None = None, time_scale: float = 1.0):
+                 openers: dict | None = None, time_scale: float = 1.0, recorder=None):
         self.cfg = cfg
         self.zio = zio
+        self.recorder = recorder      # gateway.capture.CaptureWriter or None (enqueue-only calls)
         self.time_scale = time_scale
         self.openers = openers or {}
         self._t_origin = time.time_ns()
@@ -400,6 +413,7 @@ class Pipeline:
         if st is None:
             return
         self.last_state = st
+        self._record_out("align/state", st)
         if self.zio is not None:
             self.zio.publish_state(st)
             self.zio.set_status(self.status())
@@ -412,8 +426,13 @@ class Pipeline:
         self._results.append(st)
         del self._results[:-8]     # bounded: the last few, for tests and the demo
         self.counters["results_published"] += 1
+        self._record_out("align/result", st)
         if self.zio is not None:
             asyncio.ensure_future(asyncio.to_thread(self.zio.publish_result, st))
+
+    def _record_out(self, key: str, payload: dict) -> None:
+        if self.recorder is not None:
+            self.recorder.add_out(f"{self.cfg.zenoh.prefix}/{key}", payload, time.time_ns())
 
     @property
     def results(self) -> list[dict]:
@@ -452,6 +471,7 @@ class Pipeline:
         period = 1.0 / self.cfg.publish.health_rate_hz
         while True:
             self.last_health = self.health()
+            self._record_out("health", self.last_health)
             if self.zio is not None:
                 self.zio.publish_health(self.last_health)
                 self.zio.set_status(self.status())
