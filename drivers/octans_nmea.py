@@ -26,12 +26,13 @@ nothing (it never becomes 0).
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
+
+import numpy as np
 
 from .framing import new_counters, nmea_checksum
 from .samples import AttitudeSample
 
-_TERM = re.compile(rb"[\r\n$]")
-_NON_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)")
 _HEX = re.compile(r"[0-9A-Fa-f]{1,8}")
 
@@ -288,6 +289,171 @@ def sentence_key(fields: list[str]) -> str:
     return addr
 
 
+# Framing outcome codes of frame_sentences, and sentence outcome codes of the field parsing.
+OK, TOO_LONG, TRUNCATED, NO_STAR, BAD_CHECKSUM, NON_PRINTABLE = range(6)
+GOOD, UNKNOWN, FIELD, RANGE = range(4)
+_FRAMING_SUBCOUNTER = {TOO_LONG: "too_long", TRUNCATED: "truncated",
+                       NON_PRINTABLE: "non_printable"}
+_ARRAY_COLUMNS = ("heading_true_deg", "roll_deg", "pitch_deg", "rate_of_turn_dpm")
+_HEX_LUT = np.full(256, -1, np.int16)
+for _i, _ch in enumerate(b"0123456789ABCDEF"):
+    _HEX_LUT[_ch] = _i
+for _i, _ch in enumerate(b"abcdef"):
+    _HEX_LUT[_ch] = 10 + _i
+_PRINTABLE = np.zeros(256, bool)
+_PRINTABLE[0x20:0x7F] = True
+_THS_MODE = np.zeros(256, bool)
+_THS_MODE[list(b"AEMSV")] = True
+_ROT_STATUS = np.zeros(256, bool)
+_ROT_STATUS[list(b"AV")] = True
+_POW10 = 10 ** np.arange(16, dtype=np.int64)
+_POW10F = _POW10.astype(np.float64)   # exact: every 10^k < 2^53
+
+
+@dataclass
+class Framed:
+    """Sentence candidates of one buffer, in order (see ``frame_sentences``)."""
+
+    arr: np.ndarray          # the buffer as uint8
+    start: np.ndarray        # index of each candidate's '$'
+    stop: np.ndarray         # index of the byte that ended it (CR, LF or the next '$')
+    code: np.ndarray         # OK, TOO_LONG, TRUNCATED, NO_STAR, BAD_CHECKSUM, NON_PRINTABLE
+    gap_sep: np.ndarray      # CR/LF bytes between the previous candidate and this one
+    gap_discard: np.ndarray  # other bytes there (garbage)
+    tail_sep: int
+    tail_discard: int
+    consumed: int            # bytes processed; the rest is an incomplete sentence
+
+
+def frame_sentences(buf: bytes, max_line: int) -> Framed:
+    """Find and check every sentence candidate of ``buf`` at once (numpy).
+
+    Every '$' starts a candidate, ended by the first CR, LF or '$' after it. Longer than
+    ``max_line`` without an end: TOO_LONG (only its '$' is dropped; what follows is scanned as
+    garbage). Ended by '$': TRUNCATED. Otherwise the text must end in '*hh' with the XOR of the
+    bytes between '$' and '*', and be printable ASCII. A last candidate that may still complete
+    is left unconsumed.
+    """
+    arr = np.frombuffer(buf, np.uint8)
+    n = arr.size
+    is_term = (arr == 13) | (arr == 10)
+    dollars = np.flatnonzero(arr == 36)
+    terms = np.flatnonzero(is_term)
+    big = n + max_line + 2
+    nt_i = np.searchsorted(terms, dollars, side="right")
+    nt = np.where(nt_i < terms.size, terms[np.minimum(nt_i, max(terms.size - 1, 0))]
+                  if terms.size else big, big)
+    nd = np.append(dollars[1:], big)
+    stop = np.minimum(nt, nd)
+    found = stop < dollars + 1 + max_line
+    too_long = ~found & (n >= dollars + 1 + max_line)
+    consumed = n
+    if dollars.size and not found[-1] and not too_long[-1]:
+        consumed = int(dollars[-1])
+        dollars, stop, found, too_long = dollars[:-1], stop[:-1], found[:-1], too_long[:-1]
+    code = np.full(dollars.size, OK, np.int8)
+    stop_c = np.minimum(stop, n - 1)
+    code[found & (arr[stop_c] == 36)] = TRUNCATED
+    body_len = stop - dollars - 1
+    star = np.maximum(stop_c - 3, 0)
+    shape_ok = (body_len >= 4) & (arr[star] == 42)
+    code[found & (code == OK) & ~shape_ok] = NO_STAR
+    xor = np.bitwise_xor.accumulate(arr) if n else arr
+    h1 = _HEX_LUT[arr[np.maximum(stop_c - 2, 0)]]
+    h2 = _HEX_LUT[arr[np.maximum(stop_c - 1, 0)]]
+    sent = np.where((h1 >= 0) & (h2 >= 0), h1 * 16 + h2, -1)
+    computed = (xor[np.maximum(stop_c - 4, 0)] ^ xor[dollars]) if n else sent
+    checking = found & (code == OK)
+    code[checking & (sent != computed)] = BAD_CHECKSUM
+    # counts of positions in ranges by binary search: much cheaper than cumsums over the buffer
+    bad_chars = np.flatnonzero(~_PRINTABLE[arr])
+    nonprint = np.searchsorted(bad_chars, stop) - np.searchsorted(bad_chars, dollars + 1)
+    code[found & (code == OK) & (nonprint > 0)] = NON_PRINTABLE
+    code[too_long] = TOO_LONG
+    end = np.where(too_long, dollars + 1, stop)
+    gap_start = np.concatenate([[0], end[:-1]]).astype(np.int64)
+    gap_sep = np.searchsorted(terms, dollars) - np.searchsorted(terms, gap_start)
+    gap_discard = (dollars - gap_start) - gap_sep
+    tail_start = int(end[-1]) if dollars.size else 0
+    tail_sep = int(np.searchsorted(terms, consumed) - np.searchsorted(terms, tail_start))
+    tail_discard = (consumed - tail_start) - tail_sep
+    return Framed(arr, dollars, stop, code, gap_sep, gap_discard, tail_sep, tail_discard,
+                  consumed)
+
+
+def _bulk_standard(arr, start, stop, outcome, keys, cols, valid) -> None:
+    """Vectorised HDT / THS / ROT in their standard shape 'ttXXX,<number>,<letter>*hh'.
+
+    Rows it decides get an outcome; rows in any other shape keep -1 (parsed one by one).
+    """
+    if start.size == 0:
+        return
+    n = arr.size
+    # Candidates that reached here span >= 5 bytes, so start + 7 <= n + 2: pad, never clip.
+    padded = np.concatenate([arr, np.zeros(24, np.uint8)])
+
+    def at(idx):
+        return padded[idx]
+
+    head = padded[start[:, None] + np.arange(7)].astype(np.int32)   # '$ttXXX,'
+    addr_ok = (head[:, 6] == 44) & (head[:, 1] != 80) & np.all(head[:, 1:6] != 44, axis=1)
+    name = (head[:, 3] << 16) | (head[:, 4] << 8) | head[:, 5]
+    kind = np.full(start.size, -1, np.int8)
+    for code, sentence_type in enumerate((b"HDT", b"THS", b"ROT")):
+        kind[addr_ok & (name == int.from_bytes(sentence_type, "big"))] = code
+    # ',<letter>*' ends the text, and the number field holds no comma
+    field_start = start + 7
+    field_end = stop - 5
+    width = field_end - field_start
+    commas = np.flatnonzero(arr == 44)
+    inner = np.searchsorted(commas, field_end) - np.searchsorted(commas, field_start)
+    shape = (kind >= 0) & (width >= 0) & (width <= 15) & (at(field_end) == 44) & (inner == 0)
+    rows = np.flatnonzero(shape)
+    if rows.size == 0:
+        return
+    fs, w, kind_r = field_start[rows], width[rows], kind[rows]
+    letter = at(stop[rows] - 4)
+    # Strict number '[+-]?(\d+\.?\d*|\.\d+)', column by column over all rows at once.
+    mantissa = np.zeros(rows.size, np.int64)
+    n_digits = np.zeros(rows.size, np.int32)
+    n_dots = np.zeros(rows.size, np.int32)
+    decimals = np.zeros(rows.size, np.int32)
+    bad = np.zeros(rows.size, bool)
+    negative = np.zeros(rows.size, bool)
+    for j in range(int(w.max())):
+        ch = padded[fs + j]
+        present = j < w
+        digit = ((ch - 48) < 10) & present          # uint8 wraps below '0'
+        dot = (ch == 46) & present
+        other = present & ~digit & ~dot
+        if j == 0:
+            negative = (ch == 45) & present
+            other &= ~(negative | (ch == 43))
+        bad |= other
+        mantissa = np.where(digit, mantissa * 10 + (ch.astype(np.int64) - 48), mantissa)
+        decimals += digit & (n_dots > 0)
+        n_dots += dot
+        n_digits += digit
+    empty = w == 0
+    number_ok = ~bad & (n_dots <= 1) & (n_digits >= 1)
+    # m / 10^k with m < 2^53 and 10^k exact: one correctly rounded division = float(text)
+    value = mantissa / _POW10F[decimals]
+    value = np.where(negative, -value, value)
+    value = np.where(empty, np.nan, value)
+    letter_ok = np.select([kind_r == 0, kind_r == 1], [letter == 84, _THS_MODE[letter]],
+                          _ROT_STATUS[letter])
+    field_ok = (number_ok | empty) & letter_ok
+    is_heading = kind_r <= 1
+    in_range = ~is_heading | empty | ((value >= 0.0) & (value <= 360.0))
+    res = np.where(~field_ok, FIELD, np.where(~in_range, RANGE, GOOD)).astype(np.int8)
+    outcome[rows] = res
+    keys[rows] = np.array(["HDT", "THS", "ROT"], object)[kind_r]
+    heading = np.where(value == 360.0, 0.0, value)
+    cols["heading_true_deg"][rows] = np.where(is_heading, heading, np.nan)
+    cols["rate_of_turn_dpm"][rows] = np.where(kind_r == 2, value, np.nan)
+    valid[rows] = ~((kind_r == 1) & (letter == 86))   # THS mode V: heading invalid
+
+
 class OctansNmeaParser:
     """Streaming parser of OCTANS/PHINS NMEA output; emits one AttitudeSample per cycle."""
 
@@ -317,103 +483,60 @@ class OctansNmeaParser:
         c = self.counters
         c["bytes"] += len(data)
         buf = self._buf + bytes(data) if self._buf else bytes(data)
+        fr = frame_sentences(buf, self.max_line)
         out: list[AttitudeSample] = []
-        pos, n = 0, len(buf)
-        while pos < n:
-            start = buf.find(b"$", pos)
-            if start < 0:
-                self._skip(buf, pos, n)
-                pos = n
-                break
-            if start > pos:
-                self._skip(buf, pos, start)
-            limit = min(n, start + 1 + self.max_line)
-            m = _TERM.search(buf, start + 1, limit)
-            if m is None:
-                if limit - start - 1 >= self.max_line:
-                    c["sentences"] += 1
-                    c["framing_errors"] += 1
-                    c["too_long"] += 1
-                    self._drop(1)
-                    pos = start + 1
-                    continue
-                pos = start
-                break
-            end = m.start()
+        starts, stops, codes = fr.start.tolist(), fr.stop.tolist(), fr.code.tolist()
+        gap_sep, gap_discard = fr.gap_sep.tolist(), fr.gap_discard.tolist()
+        for i, code in enumerate(codes):
+            c["separator_bytes"] += gap_sep[i]
+            if gap_discard[i]:
+                self._drop(gap_discard[i])
             c["sentences"] += 1
-            if buf[end] == 0x24:   # '$': the sentence was cut short by the next one
-                c["framing_errors"] += 1
-                c["truncated"] += 1
-                self._drop(end - start)
+            start, stop = starts[i], stops[i]
+            if code == OK:
+                self._dispatch(buf[start + 1:stop - 3], stop - start, out)
             else:
-                self._sentence(buf[start + 1:end], end - start, out)
-            pos = end
-        self._buf = buf[pos:]
+                self._count_bad_frame(code, 1 if code == TOO_LONG else stop - start)
+        c["separator_bytes"] += fr.tail_sep
+        if fr.tail_discard:
+            self._drop(fr.tail_discard)
+        self._buf = buf[fr.consumed:]
         return out
+
+    def _count_bad_frame(self, code: int, nbytes: int) -> None:
+        c = self.counters
+        if code == BAD_CHECKSUM:
+            c["checksum_errors"] += 1
+        else:
+            c["framing_errors"] += 1
+            if code in _FRAMING_SUBCOUNTER:
+                c[_FRAMING_SUBCOUNTER[code]] += 1
+        self._drop(nbytes)
 
     def flush(self) -> list[AttitudeSample]:
         """End of stream: a partial sentence is a framing error; emit the pending cycle."""
         if self._buf:
-            if self._buf.startswith(b"$"):
-                self.counters["sentences"] += 1
-                self.counters["framing_errors"] += 1
-                self.counters["truncated"] += 1
-                self._drop(len(self._buf))
-            else:
-                self._skip(self._buf, 0, len(self._buf))
+            # frame_sentences leaves only an incomplete sentence ('$' ...) in the buffer
+            self.counters["sentences"] += 1
+            self._count_bad_frame(TRUNCATED, len(self._buf))
             self._buf = b""
         return self._emit()
-
-    def _skip(self, buf: bytes, start: int, end: int) -> None:
-        """Bytes between sentences: CR/LF are separators, anything else garbage."""
-        seg = buf[start:end]
-        sep = seg.count(b"\r") + seg.count(b"\n")
-        self.counters["separator_bytes"] += sep
-        if len(seg) > sep:
-            self._drop(len(seg) - sep)
 
     def _drop(self, n: int) -> None:
         self.counters["discarded_bytes"] += n
         self._lost = True
 
     # -- sentences ---------------------------------------------------------------------------
-    def _sentence(self, body: bytes, nbytes: int, out: list) -> None:
+    def _dispatch(self, text: bytes, nbytes: int, out: list) -> None:
+        """A framed, checksum-valid, printable sentence (between '$' and '*')."""
         c = self.counters
-        if len(body) < 4 or body[-3] != 0x2A:   # '*'
-            c["framing_errors"] += 1
-            self._drop(nbytes)
-            return
-        try:
-            sent = int(body[-2:], 16)
-        except ValueError:
-            sent = -1
-        if sent < 0 or not body[-2:].isalnum() or nmea_checksum(body[:-3]) != sent:
-            c["checksum_errors"] += 1
-            self._drop(nbytes)
-            return
-        if _NON_PRINTABLE.search(body):
-            c["framing_errors"] += 1
-            c["non_printable"] += 1
-            self._drop(nbytes)
-            return
-        fields = body[:-3].decode("ascii").split(",")
-        key = sentence_key(fields)
-        entry = SENTENCES.get(key)
-        if entry is None:
+        outcome, key, values = self._parse_fields(text)
+        if outcome == UNKNOWN:
             c["unknown"] += 1
             c["frame_bytes"] += nbytes
             return
-        handler, min_fields = entry
-        try:
-            if len(fields) < min_fields:
-                raise FieldError("too few fields")
-            values = handler(fields, self.product)
-        except RangeError:
-            c["out_of_range"] += 1
-            self._drop(nbytes)
-            return
-        except (FieldError, ValueError):
-            c["field_errors"] += 1
+        if outcome != GOOD:
+            c["out_of_range" if outcome == RANGE else "field_errors"] += 1
             self._drop(nbytes)
             return
         c["frames"] += 1
@@ -422,6 +545,101 @@ class OctansNmeaParser:
             c["resyncs"] += 1
             self._lost = False
         self._add(key, values, out)
+
+    def _parse_fields(self, text: bytes) -> tuple[int, str | None, dict | None]:
+        fields = text.decode("ascii").split(",")
+        key = sentence_key(fields)
+        entry = SENTENCES.get(key)
+        if entry is None:
+            return UNKNOWN, key, None
+        handler, min_fields = entry
+        try:
+            if len(fields) < min_fields:
+                raise FieldError("too few fields")
+            return GOOD, key, handler(fields, self.product)
+        except RangeError:
+            return RANGE, key, None
+        except (FieldError, ValueError):
+            return FIELD, key, None
+
+    # -- vectorised bulk path ----------------------------------------------------------------
+    def feed_arrays(self, data: bytes) -> dict[str, np.ndarray]:
+        """Bulk path: every good sentence of ``data`` as one row of column arrays.
+
+        Same framing, checks and counters as ``feed`` (``samples``/``invalid`` excepted: no
+        cycles are assembled here, so do not mix it with ``feed`` on one parser). HDT, THS and
+        ROT in their standard shape are validated and parsed with numpy; other sentences go
+        through the same handlers as ``feed``. Missing values are NaN in these arrays.
+        Columns: sentence (str), heading_true_deg, roll_deg, pitch_deg, rate_of_turn_dpm,
+        valid (the sentence itself does not flag the data invalid).
+        """
+        c = self.counters
+        c["bytes"] += len(data)
+        buf = self._buf + bytes(data) if self._buf else bytes(data)
+        fr = frame_sentences(buf, self.max_line)
+        self._buf = buf[fr.consumed:]
+        arr = fr.arr
+        ok = np.flatnonzero(fr.code == OK)
+        m = ok.size
+        outcome = np.full(m, -1, np.int8)
+        cols = {name: np.full(m, np.nan) for name in _ARRAY_COLUMNS}
+        keys = np.empty(m, object)
+        valid = np.ones(m, bool)
+        _bulk_standard(arr, fr.start[ok], fr.stop[ok], outcome, keys, cols, valid)
+        for j in np.flatnonzero(outcome < 0).tolist():
+            i = ok[j]
+            res, key, values = self._parse_fields(buf[fr.start[i] + 1:fr.stop[i] - 3])
+            outcome[j] = res
+            keys[j] = key
+            if res == GOOD:
+                merged = {**values.get("extra", {}), **values}
+                for name in _ARRAY_COLUMNS:
+                    if merged.get(name) is not None:
+                        cols[name][j] = merged[name]
+                valid[j] = not values.get("invalid", False)
+        self._bulk_counters(fr, ok, outcome)
+        good = outcome == GOOD
+        result = {name: col[good] for name, col in cols.items()}
+        result["sentence"] = keys[good]
+        result["valid"] = valid[good]
+        return result
+
+    def _bulk_counters(self, fr, ok: np.ndarray, outcome: np.ndarray) -> None:
+        c = self.counters
+        code = fr.code.copy()
+        full = np.full(code.size, GOOD, np.int8)   # per candidate: outcome or framing code
+        full[ok] = outcome
+        nbytes = np.where(code == TOO_LONG, 1, fr.stop - fr.start)
+        c["sentences"] += int(code.size)
+        c["separator_bytes"] += int(fr.gap_sep.sum()) + fr.tail_sep
+        c["checksum_errors"] += int((code == BAD_CHECKSUM).sum())
+        framing = (code != OK) & (code != BAD_CHECKSUM)
+        c["framing_errors"] += int(framing.sum())
+        for sub, name in _FRAMING_SUBCOUNTER.items():
+            c[name] += int((code == sub).sum())
+        is_ok = code == OK
+        good = is_ok & (full == GOOD)
+        unknown = is_ok & (full == UNKNOWN)
+        c["frames"] += int(good.sum())
+        c["unknown"] += int(unknown.sum())
+        c["field_errors"] += int((is_ok & (full == FIELD)).sum())
+        c["out_of_range"] += int((is_ok & (full == RANGE)).sum())
+        kept = good | unknown
+        c["frame_bytes"] += int(nbytes[kept].sum())
+        c["discarded_bytes"] += int(nbytes[~kept].sum() + fr.gap_discard.sum()) + fr.tail_discard
+        # Lost/resync state machine, vectorised: events in stream order are (gap: set lost if
+        # bytes were discarded) then (sentence: good clears, bad sets, unknown keeps).
+        n = code.size
+        ev = np.full(2 * n + 2, -1, np.int8)
+        ev[0] = int(self._lost)
+        ev[1:2 * n + 1:2] = np.where(fr.gap_discard > 0, 1, -1)
+        ev[2:2 * n + 2:2] = np.where(good, 0, np.where(unknown, -1, 1))
+        ev[-1] = 1 if fr.tail_discard else -1
+        last = np.maximum.accumulate(np.where(ev >= 0, np.arange(ev.size), 0))
+        state = ev[last]
+        lost_before = state[1:2 * n + 1:2].astype(bool)
+        c["resyncs"] += int((good & lost_before).sum())
+        self._lost = bool(state[-1])
 
     # -- cycles ------------------------------------------------------------------------------
     def _add(self, key: str, values: dict, out: list) -> None:

@@ -12,13 +12,13 @@ from drivers import registry
 from drivers.framing import counters_balance
 from drivers.imu_can import ImuCanEncoder, encode_raw_record
 from drivers.kvh1750 import Kvh1750Encoder
-from drivers.octans_nmea import sentence
+from drivers.octans_nmea import OctansNmeaParser, sentence
 from drivers.octans_stdbin import encode_sample
 from drivers.samples import AttitudeSample
 from drivers.stim300 import Stim300Encoder
 from drvhelp import feed_chunks
 
-FUZZ = settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "60")), deadline=None,
+FUZZ = settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "200")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 CONFIGS = {"stim300": {"datagram": 0x93}, "kvh1750": {}, "imu-can": {"variant": "fd"},
            "octans-nmea": {"cycle_leader": "HDT"}, "octans-stdbin": {}}
@@ -157,3 +157,51 @@ def test_any_chunking_gives_the_same_result(name, mutations, cuts):
     got = feed_chunks(chunked, data, [c for c in cuts if c < len(data)])
     assert got == reference
     assert chunked.counters == whole.counters
+
+
+class _Recorder(OctansNmeaParser):
+    """The streaming parser, recording every good sentence's key and values."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.seen = []
+
+    def _add(self, key, values, out):
+        self.seen.append((key, values))
+        super()._add(key, values, out)
+
+
+NMEA_MIX = [sentence(b) for b in (
+    "HEHDT,12.500,T", "GPHDT,,T", "HETHS,359.99,V", "GNTHS,1.5,A", "HEROT,-12.5,A",
+    "HEROT,3.0,V", "HEHDT,360.0,T", "HEHDT,400.0,T", "HEHDT,+5.,T", "HEHDT,.5,T",
+    "HEHDT,-0.0,T", "HEHDT,12,T,x", "PHTRO,1.00,M,2.00,B", "PIXSE,ATITUD,1.0,-2.0",
+    "PHINF,04000000", "PIXSE,HT_STS,FFFD5551", "HEHDT,1e5,T", "HEHDT,0x10,T", "HEHDTX,1,T",
+    "HEROT,1.0,AA")]
+
+
+@FUZZ
+@given(picks=st.lists(st.integers(0, len(NMEA_MIX) - 1), min_size=1, max_size=40),
+       mutations=st.lists(mutation, max_size=5),
+       cut=st.integers(0, 3000))
+def test_nmea_bulk_path_matches_streaming(picks, mutations, cut):
+    frames = [NMEA_MIX[i] for i in picks]
+    data, _ = mutate(frames, mutations) if mutations else (b"".join(frames), set())
+    stream = _Recorder(product="phins")
+    stream.feed(data[:cut])
+    stream.feed(data[cut:])
+    bulk = OctansNmeaParser(product="phins")
+    cols = {k: list(v) for k, v in bulk.feed_arrays(data[:cut]).items()}
+    for k, v in bulk.feed_arrays(data[cut:]).items():
+        cols[k] += list(v)
+    skip = {"samples", "invalid"}
+    assert {k: v for k, v in bulk.counters.items() if k not in skip} == \
+        {k: v for k, v in stream.counters.items() if k not in skip}
+    assert cols["sentence"] == [key for key, _ in stream.seen]
+    for i, (key, values) in enumerate(stream.seen):
+        expected = values.get("heading_true_deg")
+        got = cols["heading_true_deg"][i]
+        assert (got != got and expected is None) or got == expected
+        rot = values.get("extra", {}).get("rate_of_turn_dpm")
+        got = cols["rate_of_turn_dpm"][i]
+        assert (got != got and rot is None) or got == rot
+        assert cols["valid"][i] == (not values.get("invalid", False))

@@ -1,0 +1,171 @@
+"""Driver throughput: frames per second per driver, beside pynmea2 and cantools on the same bytes.
+
+Run: python3 benchmarks/drivers.py [--scale 0.2]
+- STIM300: 1 M datagrams 0x93 decoded from one buffer (vectorised ``feed_arrays``), and the
+  streaming ``feed`` path that builds ImuSample objects.
+- NMEA: HDT-family sentences (HEHDT, GPHDT, GNHDT, HEROT) through our streaming path (framer +
+  parser + cycle assembly into AttitudeSample objects) and our vectorised bulk path
+  (``feed_arrays``: same checks and counters, column arrays), against ``pynmea2.parse`` on the
+  same lines (already split into strings for it).
+- CAN: our assembler (cantools decode + sample assembly) against cantools' own
+  ``Database.decode_message`` on the same frames.
+Best of 3 runs each. Numbers depend on the machine; record them with the command in docs/drivers.md.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from drivers.imu_can import ImuCanEncoder, ImuCanParser  # noqa: E402
+from drivers.kvh1750 import Kvh1750Encoder, Kvh1750Parser  # noqa: E402
+from drivers.octans_nmea import OctansNmeaParser, sentence  # noqa: E402
+from drivers.octans_stdbin import OctansStdbinParser  # noqa: E402
+from drivers.stim300 import Stim300Encoder, Stim300Parser  # noqa: E402
+
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "data")
+
+
+def best(fn, repeat=3) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def row(name: str, frames: int, seconds: float, note: str = "") -> float:
+    rate = frames / seconds
+    print(f"{name:<44} {frames:>9d} {rate:>14,.0f} /s  {note}")
+    return rate
+
+
+def bench_stim300(n: int) -> None:
+    rng = np.random.default_rng(0)
+    enc = Stim300Encoder(datagram=0x93)
+    data = enc.encode_batch(rng.normal(0, 1e-4, (n, 3)), rng.normal(0, 1e-3, (n, 3)))
+
+    def bulk():
+        out = Stim300Parser(datagram=0x93).feed_arrays(data)
+        assert len(out["counter"]) == n
+
+    row("stim300 0x93 vectorised feed_arrays", n, best(bulk), "target >= 1,000,000/s")
+    m = min(n, 50_000)
+    part = data[:m * 38]
+
+    def stream():
+        p = Stim300Parser(datagram=0x93)
+        k = 0
+        for i in range(0, len(part), 4096):
+            k += len(p.feed(part[i:i + 4096]))
+        assert k == m
+
+    row("stim300 0x93 streaming feed (ImuSample)", m, best(stream))
+
+
+def bench_kvh(n: int) -> None:
+    enc = Kvh1750Encoder()
+    data = b"".join(enc.encode((1e-5, 2e-5, 3e-5), (0.001, 0.002, 0.0098), i) for i in range(n))
+
+    def run():
+        p = Kvh1750Parser()
+        k = sum(len(p.feed(data[i:i + 4096])) for i in range(0, len(data), 4096))
+        assert k == n
+
+    row("kvh1750 streaming feed", n, best(run))
+
+
+def bench_nmea(n: int) -> tuple[float, float]:
+    # pynmea2 1.19.0 knows HDT and ROT but not THS, so THS is left out of the comparison.
+    bodies = ["HEHDT,{:.3f},T", "GPHDT,{:.2f},T", "HEROT,{:.1f},A", "GNHDT,{:.2f},T"]
+    lines = [sentence(bodies[i % 4].format((i * 0.37) % 360)) for i in range(n)]
+    data = b"".join(lines)
+    text = [ln.decode().strip() for ln in lines]
+
+    def ours():
+        p = OctansNmeaParser(cycle_leader="HDT")
+        for i in range(0, len(data), 4096):
+            p.feed(data[i:i + 4096])
+        p.flush()
+        assert p.counters["frames"] == n
+
+    r_stream = row("octans-nmea feed: framing+parse+cycles", n, best(ours),
+                   "AttitudeSample objects")
+
+    def bulk():
+        p = OctansNmeaParser()
+        cols = p.feed_arrays(data)
+        assert len(cols["sentence"]) == n
+
+    r_ours = row("octans-nmea feed_arrays: vectorised bulk", n, best(bulk), "column arrays")
+    try:
+        import pynmea2
+    except ImportError:
+        print("pynmea2 not installed: pip install pynmea2")
+        return r_ours, float("nan")
+
+    def theirs():
+        for t in text:
+            pynmea2.parse(t, check=True)
+
+    r_ref = row("pynmea2.parse(check=True), same lines", n, best(theirs))
+    print(f"{'':<44} bulk / pynmea2 = {r_ours / r_ref:.1f}x  (target >= 5x); "
+          f"streaming / pynmea2 = {r_stream / r_ref:.2f}x")
+    return r_ours, r_ref
+
+
+def bench_stdbin(repeat: int) -> None:
+    with open(os.path.join(DATA, "ixblue-stdbin", "log_STDBIN_V3.log"), "rb") as f:
+        data = f.read() * repeat
+
+    def run():
+        p = OctansStdbinParser()
+        k = sum(len(p.feed(data[i:i + 8192])) for i in range(0, len(data), 8192))
+        assert k == 17 * repeat
+
+    row("octans-stdbin V3 capture (17 frames x repeat)", 17 * repeat, best(run))
+
+
+def bench_can(n: int) -> None:
+    for variant in ("classic", "fd"):
+        enc = ImuCanEncoder(variant=variant)
+        msgs = [m for i in range(n) for m in enc.encode((1e-6, 2e-6, 3e-6), (0, 0, 0.05), i)]
+        db = enc._p.db
+
+        def ours():
+            p = ImuCanParser(variant=variant)
+            assert len(p.feed_messages(msgs)) == n
+
+        def theirs():
+            decode = db.decode_message
+            for arb, data, _ in msgs:
+                decode(arb, data)
+
+        r_ours = row(f"imu-can {variant} (decode+assemble), frames", len(msgs), best(ours),
+                     f"{n} samples")
+        r_ref = row(f"cantools decode_message {variant}, frames", len(msgs), best(theirs))
+        print(f"{'':<44} ours / cantools = {r_ours / r_ref:.2f}x")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scale", type=float, default=1.0, help="fraction of the default sizes")
+    args = ap.parse_args()
+    s = args.scale
+    print(f"{'driver / path':<44} {'frames':>9} {'rate':>17}")
+    bench_stim300(int(1_000_000 * s))
+    bench_kvh(int(50_000 * s))
+    bench_nmea(int(50_000 * s))
+    bench_stdbin(max(1, int(200 * s)))
+    bench_can(int(20_000 * s))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
