@@ -50,7 +50,7 @@ class EngineConfig:
     imu_rate_hz: float = 200.0
     imu_mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ref_mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    step_s: float = 1.0                      # filter step (covariance propagation and updates)
+    step_s: float = 2.0                      # filter step (covariance propagation and updates)
     converge_level_deg: float = 0.015        # 1-sigma roll/pitch for 'aligned'
     converge_heading_deg: float = 0.05       # 1-sigma heading for 'aligned'
     heading_from_reference: str = "auto"     # auto | always | never (coarse-phase heading)
@@ -256,7 +256,7 @@ class AlignmentEngine:
         if t <= self._processed_s:
             self.counters["ref_late"] += 1
             return
-        mat_dev = mat_from_euler(roll_deg * DEG, pitch_deg * DEG, (heading_true_deg or 0.0) * DEG)
+        mat_dev = _mat_from_euler_scalar(roll_deg * DEG, pitch_deg * DEG, (heading_true_deg or 0.0) * DEG)
         self._refs.append(RefSample(t=t, mat_gb=mat_dev @ self.mat_b_ref.T,
                                     has_heading=heading_true_deg is not None,
                                     speed_vessel=None if speed_vessel_mps is None else np.asarray(speed_vessel_mps, float)))
@@ -296,7 +296,10 @@ class AlignmentEngine:
         q, dv_b0 = self.strap.process(th, dv)
         self.coarse.add(dt, dv_b0)
         self._last_step_traj = (t, q)
-        if self.coarse.elapsed >= min(10.0, self.cfg.coarse_s):
+        # An interim solution every few seconds, for the progress display.
+        elapsed = self.coarse.elapsed
+        if elapsed >= min(10.0, self.cfg.coarse_s) and (self.coarse_solution is None
+                                                        or elapsed - self.coarse_solution.span_s >= 5.0 - 1e-9):
             self.coarse_solution = self.coarse.solve()
         if self.coarse.elapsed >= self.cfg.coarse_s - 1e-9:
             self._start_fine(refs)
@@ -463,6 +466,14 @@ class AlignmentEngine:
         """Process every buffered sample now (end of a replay or a test)."""
         if self._pending:
             self._process_step()
+
+
+def _mat_from_euler_scalar(r, p, h):
+    """rotations.mat_from_euler for one angle triple, in plain floats (it runs per sample)."""
+    cr, sr, cp, sp, ch, sh = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(h), math.sin(h)
+    return np.array([[ch * cr + sh * sp * sr, sh * cp, ch * sr - sh * sp * cr],
+                     [-sh * cr + ch * sp * sr, ch * cp, -sh * sr - ch * sp * cr],
+                     [-cp * sr, sp, cp * cr]])
 
 
 def _mat_ie(t_s):

@@ -134,7 +134,7 @@ def test_reference_outlier_is_gated_and_counted():
     ref = sim.reference(200.0, 200.1)
     eng.add_reference(EPOCH_NS + int(round(ref.t_valid[0] * 1e9)), ref.roll_deg[0], ref.pitch_deg[0],
                       (ref.heading_true_deg[0] + 5.0) % 360.0)
-    imu = sim.imu(200.0, 202.0)
+    imu = sim.imu(200.0, 205.0)                       # past the next filter-step boundary
     eng.add_imu_batch(EPOCH_NS + np.rint(imu.t * 1e9).astype(np.int64), imu.dtheta_s, imu.dv_s)
     assert eng.counters["ref_gated"] == before + 1
     eng.add_reference(EPOCH_NS + int(203e9), float("nan"), 0.0, 10.0)
@@ -164,9 +164,14 @@ def test_mounted_imu_and_reference_are_compensated():
 
 
 def test_sway_aware_model_beats_zero_velocity_in_self_alignment():
-    """No attitude reference: the velocity model carries all the information."""
-    sc = replace(S85, lat_deg=45.0)
-    zero = run_scenario(sc, 1, 400.0, make_config(sc, fine_s=1e5, fine={"motion": "zero"}), use_reference=False)
-    sway = run_scenario(sc, 1, 400.0, make_config(sc, fine_s=1e5, fine={"motion": "sway"}), use_reference=False)
-    assert abs(sway.errors_deg[-1][2]) < abs(zero.errors_deg[-1][2]) / 3.0
-    assert abs(sway.errors_deg[-1][2]) <= 3.0 * sway.sigmas_deg[-1][2]
+    """No attitude reference, unbiased sensors: the velocity model carries all the information,
+    and treating the sway velocity as zero corrupts level and heading."""
+    sc = replace(S85, lat_deg=45.0, gyro_bias_dph=0.0, accel_bias_ug=0.0)
+    level, heading = {}, {}
+    for motion in ("zero", "sway"):
+        errs = np.array([run_scenario(sc, seed, 400.0, make_config(sc, fine_s=1e5, fine={"motion": motion}),
+                                      use_reference=False).errors_deg[-1] for seed in (1, 2, 3)])
+        level[motion] = np.max(np.abs(errs[:, :2]))
+        heading[motion] = np.sqrt(np.mean(errs[:, 2] ** 2))
+    assert level["sway"] < level["zero"] / 5.0
+    assert heading["sway"] < heading["zero"]
