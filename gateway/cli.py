@@ -192,15 +192,22 @@ def build_parser() -> _Parser:
     s.add_argument("--config", required=True, metavar="FILE")
     s.set_defaults(func=not_implemented("emulate", "needs drivers.emulators"))
 
-    s = sub.add_parser("simulate", help="write a synthetic capture")
+    s = sub.add_parser("simulate", help="write a synthetic capture (truth included)")
     s.add_argument("--out", required=True, metavar="FILE.mcap")
-    s.set_defaults(func=not_implemented("simulate", "capture writing from the simulator is not wired yet"))
+    s.add_argument("--latitude", type=float, default=85.0, metavar="DEG")
+    s.add_argument("--longitude", type=float, default=10.0, metavar="DEG")
+    s.add_argument("--duration", type=float, default=300.0, metavar="S")
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--coarse-s", type=float, default=120.0, metavar="S")
+    s.add_argument("--fine-s", type=float, default=480.0, metavar="S")
+    s.set_defaults(func=_simulate_entry)
 
     s = sub.add_parser("replay", help="captured bytes through the same drivers, pipeline and engine")
     s.add_argument("capture", metavar="CAPTURE")
     s.add_argument("--speed", default="max", metavar="1|N|max")
     s.add_argument("--output", metavar="FILE.jsonl")
-    s.add_argument("--config", metavar="FILE")
+    s.add_argument("--config", metavar="FILE", help="devices and site (default: the capture's own)")
+    s.add_argument("--zenoh", action="store_true", help="also publish on the configuration's Zenoh session")
     s.set_defaults(func=_replay_entry)
 
     sub.add_parser("decode", help="parse a raw byte file with one driver", add_help=False)
@@ -227,6 +234,13 @@ def build_parser() -> _Parser:
 def _demo_entry(args) -> int:
     from gateway import demo
     return demo.main(args)
+
+
+def _simulate_entry(args) -> int:
+    if args.duration <= 0 or not -90.0 <= args.latitude <= 90.0:
+        raise UsageError("polar-gateway simulate: --duration must be > 0 and --latitude within [-90, 90]")
+    from gateway import simulate
+    return simulate.main(args)
 
 
 def _replay_entry(args) -> int:

@@ -133,6 +133,7 @@ class DeviceRunner:
         # end of a burst (a quiet quarter period) closes it at the arrival of its last bytes
         self._idle_flush_s = 0.25 / dev.rate_hz / pipeline.time_scale if dev.driver == "octans-nmea" else None
         self._flush_handle: asyncio.TimerHandle | None = None
+        self._last_arrival_ns: int | None = None
 
     def _on_link_state(self, state: str, why: str) -> None:
         """A reopened link may be a restarted device: its clock model starts again (for the
@@ -144,13 +145,28 @@ class DeviceRunner:
         if self.pipeline.recorder is not None:
             self._record(data, arrival_ns)
         arrival_ns = self.pipeline.scale_time(arrival_ns)
+        if self.pipeline.replay:
+            self._replay_idle_flush(arrival_ns)
         self._run_parser(self.parser.feed, data, arrival_ns)
-        if self._idle_flush_s is not None:
+        self._last_arrival_ns = arrival_ns
+        if self._idle_flush_s is not None and not self.pipeline.replay:
             if self._flush_handle is not None:
                 self._flush_handle.cancel()
             loop = asyncio.get_running_loop()
-            self._flush_handle = loop.call_later(self._idle_flush_s, self._run_parser,
-                                                 lambda _: self.parser.flush(), b"", arrival_ns)
+            self._flush_handle = loop.call_later(self._idle_flush_s, self.flush, arrival_ns)
+
+    def flush(self, arrival_ns: int | None = None) -> None:
+        """Let the parser emit what it holds (end of a burst, end of a replay)."""
+        t = self._last_arrival_ns if arrival_ns is None else arrival_ns
+        if t is not None:
+            self._run_parser(lambda _: self.parser.flush(), b"", t)
+
+    def _replay_idle_flush(self, arrival_ns: int) -> None:
+        """Replay: the quiet gap that closes a burst is read from the recorded times."""
+        last = self._last_arrival_ns
+        if self._idle_flush_s is not None and last is not None and \
+                arrival_ns - last > self._idle_flush_s * 1e9:
+            self.flush(last)
 
     def _record(self, data: bytes, arrival_ns: int) -> None:
         rec, name, driver = self.pipeline.recorder, self.dev.name, self.dev.driver
@@ -223,7 +239,8 @@ class EngineWorker:
 
     def __init__(self, engine, q: queue.Queue, state_period_s: float, batch: int,
                  on_state: Callable[[dict], None], on_result: Callable[[dict], None],
-                 restart_after_result: bool = False):
+                 restart_after_result: bool = False, clock: Callable[[], float] = time.monotonic):
+        self.clock = clock            # replay passes the data time: states at the data's rate
         self.engine, self.q = engine, q
         self.period = state_period_s
         self.batch = batch
@@ -253,8 +270,7 @@ class EngineWorker:
             t0 = time.perf_counter()
             try:
                 self._feed(items)
-                if time.monotonic() - self._last_state >= self.period:
-                    self._emit_state()
+                self.maybe_emit_state()
             except Exception:   # an engine bug: count, log, keep serving health and devices
                 self.counters["engine_errors"] += 1
                 log.exception("engine failed on a batch")
@@ -262,7 +278,7 @@ class EngineWorker:
 
     def _take(self) -> list:
         """Up to `batch` items; waits at most until the next state is due."""
-        timeout = max(0.0, self.period - (time.monotonic() - self._last_state))
+        timeout = max(0.0, self.period - (self.clock() - self._last_state))
         try:
             items = [self.q.get(timeout=min(timeout, 0.2) or 0.001)]
         except queue.Empty:
@@ -273,6 +289,10 @@ class EngineWorker:
             except queue.Empty:
                 break
         return items
+
+    def feed_now(self, item) -> None:
+        """Replay: feed on the caller's thread, no queue (nothing is dropped)."""
+        self._feed([item])
 
     def _feed(self, items: list) -> None:
         now = time.time_ns()
@@ -295,8 +315,12 @@ class EngineWorker:
             self.last_queue_delay_ms = delay
             self.max_queue_delay_ms = max(self.max_queue_delay_ms, delay)
 
+    def maybe_emit_state(self) -> None:
+        if self.clock() - self._last_state >= self.period:
+            self._emit_state()
+
     def _emit_state(self) -> None:
-        self._last_state = time.monotonic()
+        self._last_state = self.clock()
         st = self.engine.state().to_dict()
         self.counters["states"] += 1
         self.on_state(st)
@@ -317,10 +341,13 @@ class Pipeline:
     """Devices, engine thread, publications and health for one configuration."""
 
     def __init__(self, cfg: GatewayConfig, zio: ZenohIO | None, engine=None, parsers=None,
-                 openers: dict | None = None, time_scale: float = 1.0, recorder=None):
+                 openers: dict | None = None, time_scale: float = 1.0, recorder=None,
+                 replay_clock: Callable[[], float] | None = None):
         self.cfg = cfg
         self.zio = zio
         self.recorder = recorder      # gateway.capture.CaptureWriter or None (enqueue-only calls)
+        self.replay = replay_clock is not None   # replay: synchronous, states on data time
+        self._replay_clock = replay_clock
         self.time_scale = time_scale
         self.openers = openers or {}
         self._t_origin = time.time_ns()
@@ -333,7 +360,8 @@ class Pipeline:
         self.engine = engine
         self.worker = None if engine is None else EngineWorker(
             engine, self.q, 1.0 / cfg.publish.state_rate_hz, cfg.pipeline.imu_batch,
-            self._state_from_worker, self._result_from_worker, cfg.align.restart_after_result)
+            self._state_from_worker, self._result_from_worker, cfg.align.restart_after_result,
+            clock=replay_clock or time.monotonic)
         self.last_state: dict | None = None
         self.last_health: dict | None = None
         self._mailbox: dict | None = None
@@ -385,6 +413,9 @@ class Pipeline:
             self._put(("restart", "clock jump", time.time_ns()))
 
     def _put(self, item) -> None:
+        if self.replay:
+            self.worker.feed_now(item)
+            return
         try:
             self.q.put_nowait(item)
         except queue.Full:
@@ -394,6 +425,10 @@ class Pipeline:
 
     # ---- engine -> loop (engine thread side)
     def _state_from_worker(self, st: dict) -> None:
+        if self.replay:
+            self._mailbox = st
+            self._publish_state()
+            return
         with self._mail_lock:
             pending = self._mailbox is not None
             if pending:
@@ -403,6 +438,9 @@ class Pipeline:
             self._loop.call_soon_threadsafe(self._publish_state)
 
     def _result_from_worker(self, st: dict) -> None:
+        if self.replay:
+            self._publish_result(st)
+            return
         if self._loop is not None:
             self._loop.call_soon_threadsafe(self._publish_result, st)
 
@@ -427,7 +465,11 @@ class Pipeline:
         del self._results[:-8]     # bounded: the last few, for tests and the demo
         self.counters["results_published"] += 1
         self._record_out("align/result", st)
-        if self.zio is not None:
+        if self.zio is None:
+            return
+        if self.replay:
+            self.zio.publish_result(st)
+        else:
             asyncio.ensure_future(asyncio.to_thread(self.zio.publish_result, st))
 
     def _record_out(self, key: str, payload: dict) -> None:
@@ -453,7 +495,8 @@ class Pipeline:
             w.max_queue_delay_ms = 0.0
         zio = None if self.zio is None else dict(self.zio.counters)
         return {
-            "time_ns": time.time_ns(),
+            # replay: the data's time (the wall clock of a replay says nothing about the data)
+            "time_ns": round(self._replay_clock() * 1e9) if self.replay else time.time_ns(),
             "uptime_s": round(time.monotonic() - self._started_mono, 3),
             "phase": None if self.last_state is None else self.last_state.get("phase"),
             "devices": {n: r.health() for n, r in self.devices.items()},

@@ -1,9 +1,168 @@
-"""`polar-gateway replay`: captured bytes through the same drivers, timesync and engine."""
+"""`polar-gateway replay`: captured bytes through the same drivers, timesync and engine.
+
+The records of a capture (gateway.capture, interfaces.md "Capture file") are handed to the same
+DeviceRunner code as live reads, with their recorded arrival times, so timestamps, engine input
+and results are those the gateway computed (or would have computed) live. The pipeline runs in
+replay mode: synchronous, no queue to drop from, states at `state_rate_hz` of *data* time.
+
+Outputs: `--output FILE.jsonl` gets every publication as {"key": ..., "payload": ...} in
+publication order; with `--zenoh` the same messages are also published on the session of the
+configuration's [zenoh] table. `--speed 1|N|max` paces the records (max: as fast as possible).
+"""
 from __future__ import annotations
 
+import json
 import sys
+import time
+from pathlib import Path
+
+from gateway.config import ConfigError, load_config, parse_config_text
+from gateway.zenoh_io import dumps
+
+
+class JsonlSink:
+    """Stands in for ZenohIO: every publication becomes one JSONL line (and optionally a put)."""
+
+    def __init__(self, prefix: str, out=None, zio=None):
+        self.prefix, self.out, self.zio = prefix, out, zio
+        self.counters = {"state": 0, "result": 0, "sensors": 0, "health": 0}
+        self.last: dict[str, dict] = {}
+
+    def _line(self, key: str, payload: dict, counter: str) -> None:
+        self.counters[counter] += 1
+        self.last[key] = payload
+        if self.out is not None:
+            self.out.write('{"key":%s,"payload":%s}\n' % (json.dumps(f"{self.prefix}/{key}"),
+                                                        dumps(payload).decode()))
+
+    def publish_state(self, payload: dict) -> None:
+        self._line("align/state", payload, "state")
+        if self.zio:
+            self.zio.publish_state(payload)
+
+    def publish_result(self, payload: dict) -> None:
+        self._line("align/result", payload, "result")
+        if self.zio:
+            self.zio.publish_result(payload)
+
+    def publish_health(self, payload: dict) -> None:
+        self._line("health", payload, "health")
+        if self.zio:
+            self.zio.publish_health(payload)
+
+    def publish_sample(self, device: str, payload: dict, schema: str) -> None:
+        self._line(f"sensors/{device}", payload, "sensors")
+        if self.zio:
+            self.zio.publish_sample(device, payload, schema)
+
+    def set_status(self, payload: dict) -> None:
+        if self.zio:
+            self.zio.set_status(payload)
+
+
+def _speed(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if value <= 0:
+        raise ConfigError(f'--speed: expected 1, N > 0 or "max", got "{text}"')
+    return value
+
+
+def _records(path: Path, cfg_path: str | None):
+    """(config, record iterator) of a capture or a python-can log."""
+    from gateway import capture
+    if path.suffix.lower() in capture.CAN_LOG_SUFFIXES:
+        if not cfg_path:
+            raise ConfigError("--config: required to replay a CAN log (it names the devices)")
+        cfg = load_config(cfg_path)
+        can_devs = [d for d in cfg.devices.values() if d.transport == "can"]
+        if len(can_devs) != 1:
+            raise ConfigError("--config: a CAN log replay needs exactly one CAN device")
+        return cfg, capture.read_can_log(path, can_devs[0].name, can_devs[0].driver)
+    try:
+        cap = capture.read_capture(path)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a readable capture ({exc})") from None
+    if cfg_path:
+        cfg = load_config(cfg_path)
+    elif cap.config_toml:
+        cfg = parse_config_text(cap.config_toml)
+    else:
+        raise ConfigError(f"{path}: the capture holds no configuration; give --config")
+    return cfg, cap.records()
+
+
+def replay(path: str, cfg_path: str | None = None, speed: float | None = None, out=None,
+           zenoh_session: bool = False) -> dict:
+    """Run a capture through the pipeline; returns a summary (last state, result, counters)."""
+    from gateway import capture
+    from gateway.pipeline import Pipeline, build_parsers, make_engine
+    cfg, records = _records(Path(path), cfg_path)
+    parsers, engine = build_parsers(cfg), make_engine(cfg)
+    data_time = {"s": 0.0}
+    zio = None
+    if zenoh_session:
+        from gateway.zenoh_io import ZenohIO
+        zio = ZenohIO(cfg.zenoh).open()
+    try:
+        sink = JsonlSink(cfg.zenoh.prefix, out, zio)
+        pipe = Pipeline(cfg, sink, engine, parsers, replay_clock=lambda: data_time["s"])
+        n = _play(pipe, records, data_time, speed, capture.pack_can)
+        for runner in pipe.devices.values():
+            runner.flush()
+        engine.flush()
+        pipe.worker._emit_state()          # the state after the last sample
+        pipe.last_health = pipe.health()
+        sink.publish_health(pipe.last_health)
+    finally:
+        if zio is not None:
+            zio.close()
+    return {"records": n, "state": pipe.last_state, "result": pipe.results[-1] if pipe.results else None,
+            "publications": sink.counters, "engine": dict(engine.counters)}
+
+
+def _play(pipe, records, data_time: dict, speed: float | None, pack_can) -> int:
+    health_period = 1.0 / pipe.cfg.publish.health_rate_hz
+    next_health = None
+    t_first = wall0 = None
+    n = 0
+    for rec in records:
+        runner = pipe.devices.get(rec.device)
+        if runner is None:
+            continue                        # a channel the configuration does not use
+        if t_first is None:
+            t_first, wall0 = rec.log_time_ns, time.monotonic()
+            next_health = rec.log_time_ns / 1e9 + health_period
+        data_time["s"] = rec.log_time_ns / 1e9
+        if speed is not None:
+            delay = wall0 + (rec.log_time_ns - t_first) / 1e9 / speed - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        data = rec.payload if rec.kind == "serial" else pack_can(rec.payload)
+        runner.on_data(data, rec.log_time_ns)
+        pipe.worker.maybe_emit_state()
+        if data_time["s"] >= next_health:
+            next_health += health_period
+            pipe.last_health = pipe.health()
+            pipe.zio.publish_health(pipe.last_health)
+        n += 1
+    return n
 
 
 def main(args) -> int:
-    print("polar-gateway: replay: not implemented yet", file=sys.stderr)
-    return 1
+    speed = _speed(args.speed)
+    out = open(args.output, "w", encoding="utf-8") if args.output else None
+    try:
+        summary = replay(args.capture, args.config, speed, out, zenoh_session=args.zenoh)
+    finally:
+        if out is not None:
+            out.close()
+    st = summary["state"] or {}
+    print(json.dumps({"records": summary["records"], "phase": st.get("phase"),
+                      "result": summary["result"], "publications": summary["publications"],
+                      "engine": summary["engine"]}), file=sys.stdout)
+    return 0

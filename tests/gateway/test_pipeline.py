@@ -49,7 +49,10 @@ async def test_accelerated_alignment_publishes_states_and_result(devices, port, 
         runner = asyncio.create_task(pipe.run(stop))
         devices.start()
         try:
-            assert await until(lambda: pipe.results, timeout=25.0), pipe.health()
+            assert await until(lambda: pipe.results, timeout=25.0), (
+                pipe.last_state and (pipe.last_state["phase"], pipe.last_state["reason"],
+                                     pipe.last_state["elapsed_s"], pipe.last_state["sigma_deg"]),
+                pipe.engine.counters, pipe.devices["imu"].timeline.clock.stats())
         finally:
             stop.set()
             await asyncio.wait_for(runner, 10.0)
