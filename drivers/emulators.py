@@ -1,4 +1,4 @@
-"""Emulated devices: encoded frames at the device rate on a real pty or a python-can bus, with faults.
+"""Emulated devices: encoded frames at the device rate on a pty or a python-can bus, with faults.
 
 References: ../shared/research/dependencies.md (os.openpty + tty.setraw: pyserial and
 serial_asyncio_fast open the slave path like a USB-serial port; python-can ``virtual`` buses in
@@ -97,7 +97,8 @@ def make_frame_encoder(driver: str, config: dict | None = None) -> Callable[[int
     rate = float(cfg.get("rate_hz", 200.0))
     if driver == "stim300":
         dg = cfg.get("datagram", 0x93)
-        enc = Stim300Encoder(rate, cfg.get("output", "increment"), int(cfg.get("accel_range_g", 10)),
+        enc = Stim300Encoder(rate, cfg.get("output", "increment"),
+                             int(cfg.get("accel_range_g", 10)),
                              int(dg, 0) if isinstance(dg, str) else int(dg))
         latency = float(cfg.get("latency_s", 0.0))
         return lambda i, item: enc.encode(item[1], item[2], counter=i, latency_s=latency)
@@ -124,7 +125,8 @@ class FaultInjector:
                  bitflip_prob: float = 0.0, drop_prob: float = 0.0, truncate_prob: float = 0.0):
         self.rng = np.random.default_rng(seed)
         self.garbage_prob, self.garbage_len = garbage_prob, garbage_len
-        self.bitflip_prob, self.drop_prob, self.truncate_prob = bitflip_prob, drop_prob, truncate_prob
+        self.bitflip_prob, self.drop_prob = bitflip_prob, drop_prob
+        self.truncate_prob = truncate_prob
         self.counts = {"frames": 0, "dropped": 0, "truncated": 0, "flipped": 0,
                        "garbage_bursts": 0, "garbage_bytes": 0}
 

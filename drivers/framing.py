@@ -124,9 +124,10 @@ class ByteFramer:
     """Base class of the binary parsers: buffering, sync scan, resync and byte accounting.
 
     Subclasses implement ``_find_sync(buf, start) -> int`` (index of the next possible frame
-    start, or -1) and ``_try_frame(buf, pos, out) -> int`` (frame length consumed, or a tuple
-    (bytes consumed, frames) for a run of frames, NEED_MORE, or REJECT after counting the reason). ``sync_keep`` is how many trailing bytes may be the start
-    of a sync pattern and must be kept when no sync is found.
+    start, or -1) and ``_try_frame(buf, pos, out) -> int`` (frame length consumed, or a
+    tuple (bytes consumed, frames) for a run of frames, NEED_MORE, or REJECT after counting the
+    reason). ``sync_keep`` is how many trailing bytes may be the start of a sync pattern and must
+    be kept when no sync is found. ``_finish(out)`` turns what was collected into samples.
     """
 
     sync_keep = 0

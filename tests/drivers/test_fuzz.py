@@ -4,6 +4,8 @@ Properties: feeding never raises; every valid frame no mutation touched is recov
 counters add up (every byte in a frame, discarded, a separator, or still buffered; every NMEA
 sentence candidate in exactly one outcome); any chunking gives the same samples and counters.
 """
+import os
+
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -18,7 +20,7 @@ from drivers.samples import AttitudeSample
 from drivers.stim300 import Stim300Encoder
 from drvhelp import feed_chunks
 
-FUZZ = settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "200")), deadline=None,
+FUZZ = settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "200")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 CONFIGS = {"stim300": {"datagram": 0x93}, "kvh1750": {}, "imu-can": {"variant": "fd"},
            "octans-nmea": {"cycle_leader": "HDT"}, "octans-stdbin": {}}

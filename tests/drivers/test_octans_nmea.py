@@ -1,4 +1,4 @@
-"""OCTANS/PHINS NMEA: every real line, signs, status tables, cycles, and the checksum's blind spots."""
+"""OCTANS/PHINS NMEA: every real line, signs, status tables, cycles, the checksum's blind spots."""
 import pytest
 
 from drivers.framing import counters_balance
