@@ -183,10 +183,20 @@ class Stim300Parser(ByteFramer):
         return self._decode(chunks)
 
     def feed(self, data: bytes) -> list[ImuSample]:
-        return self.to_samples(self.feed_arrays(data))
+        self.counters["bytes"] += len(data)
+        buf = self._buf
+        buf += data
+        chunks: list[bytes] = []
+        pos = self._scan(buf, 0, chunks)
+        del buf[:pos]
+        return self._finish(chunks)
 
     def _finish(self, out: list) -> list[ImuSample]:
-        return self.to_samples(self._decode(out))
+        # numpy costs ~100 us per call whatever the size: a few datagrams (the live case, one
+        # read per datagram) take the pure-Python decode, which gives bit-identical values.
+        if sum(map(len, out)) >= self.bulk_min_rows * self.layout.length:
+            return self.to_samples(self._decode(out))
+        return self._samples(self._decode_py(out))
 
     def _decode(self, chunks: list[bytes]) -> dict[str, np.ndarray]:
         lay = self.layout
@@ -234,6 +244,80 @@ class Stim300Parser(ByteFramer):
         self.counters["invalid"] += int(n - result["valid"].sum())
         return result
 
+    def _decode_py(self, chunks: list[bytes]) -> dict[str, list]:
+        """The same columns as ``_decode`` (as lists), in pure Python, for a few datagrams."""
+        lay = self.layout
+        data = b"".join(chunks)
+        L = lay.length
+        rng = self.accel_range_g
+        incr = self.output == "increment"
+        g_lsb = GYRO_INCR_LSB * DEG if incr else GYRO_RATE_LSB * DEG * self.dt
+        a_lsb = ACC_INCR_LSB[rng] if incr else ACC_G_LSB[rng] * G0 * self.dt
+        i_lsb = INCL_INCR_LSB if incr else INCL_G_LSB * G0 * self.dt
+        cols: dict[str, list] = {"dtheta_s": [], "dv_s": [] if lay.has_acc else None,
+                                 "status_gyro": [], "counter": [], "latency_s": []}
+        if lay.has_acc:
+            cols["status_acc"] = []
+        if lay.has_incl:
+            cols["dv_incl_s"], cols["status_incl"] = [], []
+        for cluster, _ in lay.temps:
+            cols[f"temp_{cluster}_c"], cols[f"status_temp_{cluster}"] = [], []
+        if lay.has_pps:
+            cols["pps_raw"], cols["status_pps"] = [], []
+        for base in range(0, len(data), L):
+            row = data[base:base + L]
+            cols["dtheta_s"].append([float(v) * g_lsb for v in _i24_py(row, 1)])
+            cols["status_gyro"].append(row[10])
+            if lay.has_acc:
+                cols["dv_s"].append([float(v) * a_lsb for v in _i24_py(row, lay.acc)])
+                cols["status_acc"].append(row[lay.acc + 9])
+            if lay.has_incl:
+                cols["dv_incl_s"].append([float(v) * i_lsb for v in _i24_py(row, lay.incl)])
+                cols["status_incl"].append(row[lay.incl + 9])
+            for cluster, off in lay.temps:
+                temps = [int.from_bytes(row[off + 2 * k:off + 2 * k + 2], "big", signed=True)
+                         * TEMP_LSB for k in range(3)]
+                cols[f"temp_{cluster}_c"].append(temps)
+                cols[f"status_temp_{cluster}"].append(row[off + 6])
+            if lay.has_pps:
+                cols["pps_raw"].append(int.from_bytes(row[lay.pps:lay.pps + 3], "big"))
+                cols["status_pps"].append(row[lay.pps + 3])
+            cols["counter"].append(row[lay.counter])
+            cols["latency_s"].append(int.from_bytes(row[lay.counter + 1:lay.counter + 3], "big")
+                                     * 1e-6)
+        cols["t_sensor"] = [u * self.dt for u in self._unwrap_py(cols["counter"])]
+        g_lim = 1.1 * GYRO_RANGE_DPS * DEG * self.dt
+        a_lim = 1.1 * self.accel_range_g * G0 * self.dt
+        oor, valid = [], []
+        for i, dtheta in enumerate(cols["dtheta_s"]):
+            bad = any(v > g_lim or v < -g_lim for v in dtheta)
+            if lay.has_acc:
+                bad |= any(v > a_lim or v < -a_lim for v in cols["dv_s"][i])
+            oor.append(bad)
+            flagged = cols["status_gyro"][i] != 0 or (lay.has_acc and cols["status_acc"][i] != 0)
+            valid.append(not (flagged or bad))
+        cols["out_of_range"], cols["valid"] = oor, valid
+        n = len(valid)
+        self.counters["samples"] += n
+        self.counters["out_of_range"] += sum(oor)
+        self.counters["invalid"] += n - sum(valid)
+        return cols
+
+    def _unwrap_py(self, counters: list[int]) -> list[int]:
+        out = []
+        for value in counters:
+            if self._last_counter is None:
+                unwrapped = value
+            else:
+                step = (value - self._last_counter) % 256 or 256
+                if step != 1:
+                    self.counters["sequence_gaps"] += 1
+                    self.counters["missing_frames"] += step - 1
+                unwrapped = self._unwrapped + step
+            self._last_counter, self._unwrapped = value, unwrapped
+            out.append(unwrapped)
+        return out
+
     def _unwrap(self, counter: np.ndarray) -> np.ndarray:
         if counter.size == 0:
             return counter
@@ -265,10 +349,13 @@ class Stim300Parser(ByteFramer):
 
     def to_samples(self, arrays: dict[str, np.ndarray]) -> list[ImuSample]:
         """Column arrays (from ``feed_arrays``) to ImuSample objects."""
-        n = len(arrays["counter"])
+        return self._samples({k: v.tolist() for k, v in arrays.items() if v is not None})
+
+    def _samples(self, cols: dict[str, list]) -> list[ImuSample]:
+        n = len(cols["counter"])
         if n == 0:
             return []
-        cols = {k: v.tolist() for k, v in arrays.items() if v is not None}
+        cols = {k: v for k, v in cols.items() if v is not None}
         dv = cols.get("dv_s")
         temp = cols.get("temp_gyro_c")
         status_keys = [k for k in cols if k.startswith("status_")]
@@ -349,6 +436,10 @@ class Stim300Encoder:
     def encode(self, dtheta_s, dv_s=None, counter: int = 0, **kw) -> bytes:
         """One datagram."""
         return self.encode_batch([dtheta_s], None if dv_s is None else [dv_s], counter, **kw)
+
+
+def _i24_py(row: bytes, off: int) -> list[int]:
+    return [int.from_bytes(row[off + 3 * k:off + 3 * k + 3], "big", signed=True) for k in range(3)]
 
 
 def _put_i24(rows: np.ndarray, off: int, values: np.ndarray) -> None:

@@ -45,9 +45,12 @@ def test_round_trip_every_id_output_and_range(ident, output, rng_g):
     dtheta, dv = _random_increments(20, 500.0)
     data = Stim300Encoder(**cfg).encode_batch(dtheta, dv, counter0=250, latency_s=0.000321)
     parser = Stim300Parser(**cfg)
-    samples = parser.feed(data)
+    samples = parser.feed(data)                      # 20 datagrams: the numpy decode
     assert len(samples) == 20
     lay = layout_of(ident)
+    one_by_one = Stim300Parser(**cfg)                # one datagram per feed: the Python decode
+    assert feed_chunks(one_by_one, data, range(0, len(data), lay.length)) == samples
+    assert one_by_one.counters == parser.counters
     got = np.array([s.dtheta_s for s in samples])
     tol = (2.0 ** -21 if output == "increment" else 2.0 ** -14 / 500.0) * math.pi / 180
     assert np.abs(got - dtheta).max() <= tol
@@ -183,3 +186,19 @@ def test_bad_configuration_rejected():
         Stim300Parser(accel_range_g=7)
     with pytest.raises(ValueError):
         Stim300Parser(output="delta")
+
+
+def test_status_and_range_agree_between_python_and_numpy_decodes():
+    enc = Stim300Encoder(rate_hz=2000.0, datagram=0xF7)
+    frames = [enc.encode((math.radians(3.9) if i % 5 == 0 else 1e-5, 0, 0), (0, 0, 0.005),
+                         counter=i, status=(1 << (i % 8)) if i % 3 == 0 else 0)
+              for i in range(24)]
+    data = b"".join(frames)
+    bulk, single = Stim300Parser(datagram=0xF7), Stim300Parser(datagram=0xF7)
+    a = bulk.feed(data)
+    b = feed_chunks(single, data, range(0, len(data), len(frames[0])))
+    assert a == b and bulk.counters == single.counters
+    assert bulk.counters["out_of_range"] == 5 and bulk.counters["invalid"] == 5 + 8 - 2
+    assert a[3].flags == ("gyro_channel_error", "acc_channel_error")
+    assert a[0].flags == ("gyro_x_channel", "acc_x_channel", "out_of_range")
+    assert a[1].valid and not a[3].valid
