@@ -381,6 +381,56 @@ def frame_sentences(buf: bytes, max_line: int) -> Framed:
                   consumed)
 
 
+_TERM = re.compile(rb"[\r\n$]")
+_NON_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
+_HEX2 = re.compile(rb"[0-9A-Fa-f]{2}")
+SMALL_BUFFER = 4096   # below this, frame_sentences_py (numpy costs ~100 us per call)
+
+
+def frame_sentences_py(buf: bytes, max_line: int) -> Framed:
+    """``frame_sentences`` in pure Python (same rules, same result; ``arr`` is None), for the
+    short reads of a live serial port."""
+    n = len(buf)
+    starts, stops, codes, gap_sep, gap_discard = [], [], [], [], []
+    pos, consumed = 0, n
+    while True:
+        d = buf.find(b"$", pos)
+        if d < 0:
+            break
+        limit = min(n, d + 1 + max_line)
+        m = _TERM.search(buf, d + 1, limit)
+        if m is None:
+            if limit - d - 1 < max_line:
+                consumed = d          # may still complete
+                break
+            code, stop, end = TOO_LONG, limit, d + 1
+        else:
+            stop = end = m.start()
+            code = TRUNCATED if buf[stop] == 36 else _check_sentence(buf[d + 1:stop])
+        gap = buf[pos:d]
+        sep = gap.count(b"\r") + gap.count(b"\n")
+        starts.append(d)
+        stops.append(stop)
+        codes.append(code)
+        gap_sep.append(sep)
+        gap_discard.append(len(gap) - sep)
+        pos = end
+    tail = buf[pos:consumed]
+    tail_sep = tail.count(b"\r") + tail.count(b"\n")
+    return Framed(None, starts, stops, codes, gap_sep, gap_discard, tail_sep,
+                  len(tail) - tail_sep, consumed)
+
+
+def _check_sentence(body: bytes) -> int:
+    if len(body) < 4 or body[-3] != 0x2A:
+        return NO_STAR
+    if not _HEX2.fullmatch(body, len(body) - 2) or nmea_checksum(body[:-3]) != int(body[-2:], 16):
+        return BAD_CHECKSUM
+    if _NON_PRINTABLE.search(body):
+        return NON_PRINTABLE
+    return OK
+
+
 def _bulk_standard(arr, start, stop, outcome, keys, cols, valid) -> None:
     """Vectorised HDT / THS / ROT in their standard shape 'ttXXX,<number>,<letter>*hh'.
 
@@ -483,10 +533,15 @@ class OctansNmeaParser:
         c = self.counters
         c["bytes"] += len(data)
         buf = self._buf + bytes(data) if self._buf else bytes(data)
-        fr = frame_sentences(buf, self.max_line)
+        if len(buf) < SMALL_BUFFER:
+            fr = frame_sentences_py(buf, self.max_line)
+            starts, stops, codes, gap_sep, gap_discard = (
+                fr.start, fr.stop, fr.code, fr.gap_sep, fr.gap_discard)
+        else:
+            fr = frame_sentences(buf, self.max_line)
+            starts, stops, codes = fr.start.tolist(), fr.stop.tolist(), fr.code.tolist()
+            gap_sep, gap_discard = fr.gap_sep.tolist(), fr.gap_discard.tolist()
         out: list[AttitudeSample] = []
-        starts, stops, codes = fr.start.tolist(), fr.stop.tolist(), fr.code.tolist()
-        gap_sep, gap_discard = fr.gap_sep.tolist(), fr.gap_discard.tolist()
         for i, code in enumerate(codes):
             c["separator_bytes"] += gap_sep[i]
             if gap_discard[i]:

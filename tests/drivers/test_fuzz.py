@@ -207,3 +207,21 @@ def test_nmea_bulk_path_matches_streaming(picks, mutations, cut):
         got = cols["rate_of_turn_dpm"][i]
         assert (got != got and rot is None) or got == rot
         assert cols["valid"][i] == (not values.get("invalid", False))
+
+
+NMEA_BYTES = SYNC_BYTES + [b"\r", b"\n", b"*", b"HEHDT,5.021,T*29", b"*29", b"\x7f", b"a" * 30]
+
+
+@FUZZ
+@given(data=st.lists(st.one_of(st.sampled_from(NMEA_BYTES), st.binary(max_size=8),
+                               st.sampled_from(NMEA_MIX)), max_size=80).map(b"".join),
+       max_line=st.sampled_from([8, 20, 200]))
+def test_nmea_python_and_numpy_framers_agree(data, max_line):
+    from drivers.octans_nmea import TOO_LONG, frame_sentences, frame_sentences_py
+    a, b = frame_sentences(data, max_line), frame_sentences_py(data, max_line)
+    assert a.code.tolist() == b.code
+    assert a.start.tolist() == b.start
+    assert [s for s, c in zip(a.stop.tolist(), b.code) if c != TOO_LONG] == \
+        [s for s, c in zip(b.stop, b.code) if c != TOO_LONG]
+    assert a.gap_sep.tolist() == b.gap_sep and a.gap_discard.tolist() == b.gap_discard
+    assert (a.tail_sep, a.tail_discard, a.consumed) == (b.tail_sep, b.tail_discard, b.consumed)

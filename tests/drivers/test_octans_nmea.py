@@ -208,3 +208,15 @@ def test_encoder_round_trip(protocol):
     assert s.roll_deg == pytest.approx(-12.5) and s.pitch_deg == pytest.approx(3.25)
     assert s.heading_true_deg == pytest.approx(359.5)
     assert parser.counters["checksum_errors"] == 0 and parser.counters["field_errors"] == 0
+
+
+def test_large_reads_numpy_framer_and_small_reads_python_framer_agree():
+    data = (read("nmea/mixed-with-bad.nmea") + b"\x00garbage$$"
+            + read("nmea/phins-whoi-atlantis.nmea")
+            + b"$" + b"x" * 250 + read("nmea/phins-standard-bremen.nmea")) * 40
+    assert len(data) > 4096 * 10
+    whole, small = OctansNmeaParser(product="phins"), OctansNmeaParser(product="phins")
+    a = whole.feed(data) + whole.flush()
+    b = feed_chunks(small, data, range(0, len(data), 97))
+    assert a == b and whole.counters == small.counters
+    assert whole.counters["too_long"] == 40 and whole.counters["checksum_errors"] == 80
