@@ -433,13 +433,43 @@ class Stim300Encoder:
             out[:, lay.length - 4 + i] = (crc >> np.uint32(shift)) & np.uint32(0xFF)
         return out.tobytes()
 
-    def encode(self, dtheta_s, dv_s=None, counter: int = 0, **kw) -> bytes:
-        """One datagram."""
-        return self.encode_batch([dtheta_s], None if dv_s is None else [dv_s], counter, **kw)
+    def encode(self, dtheta_s, dv_s=None, counter: int = 0, latency_s: float = 0.0,
+               temperature_c: float = 25.0, status: int = 0) -> bytes:
+        """One datagram, in pure Python (an emulator encodes one per period; numpy per call
+        would cost ~100 us). Same bytes as ``encode_batch`` (tested)."""
+        lay = self.layout
+        rng = self.accel_range_g
+        if self.output == "increment":
+            g_div, a_div = GYRO_INCR_LSB * DEG, ACC_INCR_LSB[rng]
+        else:
+            g_div, a_div = GYRO_RATE_LSB * DEG * self.dt, ACC_G_LSB[rng] * G0 * self.dt
+        dv = (0.0, 0.0, 0.0) if dv_s is None else dv_s
+        out = bytearray([lay.ident])
+        out += _pack_i24([float(v) / g_div for v in dtheta_s]) + bytes([status & 0xFF])
+        if lay.has_acc:
+            out += _pack_i24([float(v) / a_div for v in dv]) + bytes([status & 0xFF])
+        if lay.has_incl:
+            out += bytes(10)
+        temp = (int(round(temperature_c / TEMP_LSB)) & 0xFFFF).to_bytes(2, "big")
+        for _ in lay.temps:
+            out += temp * 3 + b"\0"
+        if lay.has_pps:
+            out += bytes(4)
+        out += bytes([counter % 256]) + (int(round(latency_s * 1e6)) & 0xFFFF).to_bytes(2, "big")
+        crc = crc32_mpeg2(bytes(lay.dummy), crc32_mpeg2(out))
+        return bytes(out) + crc.to_bytes(4, "big")
 
 
 def _i24_py(row: bytes, off: int) -> list[int]:
     return [int.from_bytes(row[off + 3 * k:off + 3 * k + 3], "big", signed=True) for k in range(3)]
+
+
+def _pack_i24(values) -> bytes:
+    out = b""
+    for v in values:
+        raw = min(max(round(v), -(1 << 23)), (1 << 23) - 1)
+        out += (raw & 0xFFFFFF).to_bytes(3, "big")
+    return out
 
 
 def _put_i24(rows: np.ndarray, off: int, values: np.ndarray) -> None:

@@ -43,7 +43,11 @@ def _random_increments(n, rate_hz, seed=0):
 def test_round_trip_every_id_output_and_range(ident, output, rng_g):
     cfg = dict(rate_hz=500.0, output=output, accel_range_g=rng_g, datagram=ident)
     dtheta, dv = _random_increments(20, 500.0)
-    data = Stim300Encoder(**cfg).encode_batch(dtheta, dv, counter0=250, latency_s=0.000321)
+    enc = Stim300Encoder(**cfg)
+    data = enc.encode_batch(dtheta, dv, counter0=250, latency_s=0.000321, temperature_c=31.5)
+    singles = b"".join(enc.encode(dtheta[i], dv[i], counter=250 + i, latency_s=0.000321,
+                                  temperature_c=31.5) for i in range(20))
+    assert singles == data     # the pure-Python and the numpy encoders agree byte for byte
     parser = Stim300Parser(**cfg)
     samples = parser.feed(data)                      # 20 datagrams: the numpy decode
     assert len(samples) == 20
