@@ -27,7 +27,7 @@ from . import earth
 from .coarse import CoarseAligner, coarse_cov_n, heading_bound
 from .fine import DEG, DPH, UG, FineAligner, FineConfig, RefSample
 from .navframes import make_frame
-from .rotations import (euler_from_mat, mat_from_euler, mat_from_euler_deg, mat_from_quat, quat_from_mat,
+from .rotations import (euler_from_mat, mat_from_euler_deg, mat_from_quat, quat_from_mat,
                         skew)
 from .strapdown import Strapdown
 
