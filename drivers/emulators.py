@@ -99,7 +99,8 @@ def make_frame_encoder(driver: str, config: dict | None = None) -> Callable[[int
         dg = cfg.get("datagram", 0x93)
         enc = Stim300Encoder(rate, cfg.get("output", "increment"),
                              int(cfg.get("accel_range_g", 10)),
-                             int(dg, 0) if isinstance(dg, str) else int(dg))
+                             int(dg, 0) if isinstance(dg, str) else int(dg),
+                             bool(cfg.get("crlf", False)))
         latency = float(cfg.get("latency_s", 0.0))
         return lambda i, item: enc.encode(item[1], item[2], counter=i, latency_s=latency)
     if driver == "kvh1750":

@@ -42,7 +42,8 @@ def _stim300(cfg: dict) -> Stim300Parser:
     return Stim300Parser(rate_hz=float(cfg.get("rate_hz", 2000.0)),
                          output=cfg.get("output", "increment"),
                          accel_range_g=_int(cfg.get("accel_range_g", 10)),
-                         datagram=_int(cfg.get("datagram", 0x93)))
+                         datagram=_int(cfg.get("datagram", 0x93)),
+                         crlf=bool(cfg.get("crlf", False)))
 
 
 def _kvh1750(cfg: dict) -> Kvh1750Parser:
@@ -70,7 +71,7 @@ def _octans_stdbin(cfg: dict) -> OctansStdbinParser:
 
 DRIVERS: dict[str, Driver] = {d.name: d for d in (
     Driver("stim300", "imu", "bytes",
-           frozenset({"output", "accel_range_g", "datagram"}), _stim300),
+           frozenset({"output", "accel_range_g", "datagram", "crlf"}), _stim300),
     Driver("kvh1750", "imu", "bytes", frozenset({"output", "temperature_unit"}), _kvh1750),
     Driver("imu-can", "imu", "can",
            frozenset({"dbc", "variant", "signal_map", "max_pending"}), _imu_can),

@@ -115,8 +115,8 @@ class Stim300Parser(ByteFramer):
     bulk_max_rows = 1 << 16
 
     def __init__(self, rate_hz: float = 2000.0, output: str = "increment",
-                 accel_range_g: int = 10, datagram: int = 0x93):
-        super().__init__("crc_errors")
+                 accel_range_g: int = 10, datagram: int = 0x93, crlf: bool = False):
+        super().__init__("crc_errors", "missing_crlf")
         if output not in ("increment", "rate"):
             raise ValueError(f"output must be 'increment' or 'rate', not {output!r}")
         if accel_range_g not in ACC_G_LSB:
@@ -124,6 +124,9 @@ class Stim300Parser(ByteFramer):
         if rate_hz <= 0:
             raise ValueError("rate_hz must be > 0")
         self.layout = layout_of(datagram)
+        # "termination" configured: CR LF after the CRC (not covered by it)
+        self.crlf = bool(crlf)
+        self.frame_len = self.layout.length + (2 if self.crlf else 0)
         self.rate_hz = float(rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.output = output
@@ -144,12 +147,16 @@ class Stim300Parser(ByteFramer):
         return crc == int.from_bytes(buf[body_end:body_end + 4], "big")
 
     def _try_frame(self, buf: bytearray, pos: int, out: list):
-        length = self.layout.length
+        length = self.frame_len
         if len(buf) - pos < length:
             return NEED_MORE
         if not self._frame_ok(buf, pos):
             self.counters["checksum_errors"] += 1
             self.counters["crc_errors"] += 1
+            return REJECT
+        if self.crlf and buf[pos + length - 2:pos + length] != b"\r\n":
+            self.counters["framing_errors"] += 1
+            self.counters["missing_crlf"] += 1
             return REJECT
         rows = min((len(buf) - pos) // length, self.bulk_max_rows)
         run = 1
@@ -161,14 +168,16 @@ class Stim300Parser(ByteFramer):
     def _valid_run(self, buf: bytearray, pos: int, rows: int) -> int:
         """How many aligned datagrams from ``pos`` pass the ID and CRC check, vectorised."""
         lay = self.layout
-        block = np.frombuffer(buf, np.uint8, count=rows * lay.length, offset=pos)
-        block = block.reshape(rows, lay.length)
+        block = np.frombuffer(buf, np.uint8, count=rows * self.frame_len, offset=pos)
+        block = block.reshape(rows, self.frame_len)
         body = block[:, :lay.length - 4]
         if lay.dummy:
             body = np.hstack([body, np.zeros((rows, lay.dummy), np.uint8)])
-        sent = block[:, -4:].astype(np.uint32)
+        sent = block[:, lay.length - 4:lay.length].astype(np.uint32)
         sent = (sent[:, 0] << 24) | (sent[:, 1] << 16) | (sent[:, 2] << 8) | sent[:, 3]
         ok = (block[:, 0] == lay.ident) & (crc32_mpeg2_rows(body) == sent)
+        if self.crlf:
+            ok &= (block[:, lay.length] == 13) & (block[:, lay.length + 1] == 10)
         return rows if ok.all() else int(np.argmin(ok))
 
     # -- decoding ----------------------------------------------------------------------------
@@ -194,13 +203,13 @@ class Stim300Parser(ByteFramer):
     def _finish(self, out: list) -> list[ImuSample]:
         # numpy costs ~100 us per call whatever the size: a few datagrams (the live case, one
         # read per datagram) take the pure-Python decode, which gives bit-identical values.
-        if sum(map(len, out)) >= self.bulk_min_rows * self.layout.length:
+        if sum(map(len, out)) >= self.bulk_min_rows * self.frame_len:
             return self.to_samples(self._decode(out))
         return self._samples(self._decode_py(out))
 
     def _decode(self, chunks: list[bytes]) -> dict[str, np.ndarray]:
         lay = self.layout
-        rows = np.frombuffer(b"".join(chunks), np.uint8).reshape(-1, lay.length)
+        rows = np.frombuffer(b"".join(chunks), np.uint8).reshape(-1, self.frame_len)
         n = rows.shape[0]
         gyro = _i24(rows, 1).astype(np.float64)
         acc = _i24(rows, lay.acc).astype(np.float64) if lay.has_acc else None
@@ -248,7 +257,7 @@ class Stim300Parser(ByteFramer):
         """The same columns as ``_decode`` (as lists), in pure Python, for a few datagrams."""
         lay = self.layout
         data = b"".join(chunks)
-        L = lay.length
+        L = self.frame_len
         rng = self.accel_range_g
         incr = self.output == "increment"
         g_lsb = GYRO_INCR_LSB * DEG if incr else GYRO_RATE_LSB * DEG * self.dt
@@ -386,8 +395,9 @@ class Stim300Encoder:
     """Encodes increments (rad, m/s per sample) into STIM300 datagrams of one ID."""
 
     def __init__(self, rate_hz: float = 2000.0, output: str = "increment",
-                 accel_range_g: int = 10, datagram: int = 0x93):
+                 accel_range_g: int = 10, datagram: int = 0x93, crlf: bool = False):
         self.layout = layout_of(datagram)
+        self.tail = b"\r\n" if crlf else b""
         self.rate_hz = float(rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.output = output
@@ -427,10 +437,12 @@ class Stim300Encoder:
         rows[:, lay.counter + 1] = lat >> 8 & 0xFF
         rows[:, lay.counter + 2] = lat & 0xFF
         crc = crc32_mpeg2_rows(rows)
-        out = np.empty((n, lay.length), np.uint8)
+        out = np.empty((n, lay.length + len(self.tail)), np.uint8)
         out[:, :lay.length - 4] = rows[:, :lay.length - 4]
         for i, shift in enumerate((24, 16, 8, 0)):
             out[:, lay.length - 4 + i] = (crc >> np.uint32(shift)) & np.uint32(0xFF)
+        if self.tail:
+            out[:, lay.length:] = np.frombuffer(self.tail, np.uint8)
         return out.tobytes()
 
     def encode(self, dtheta_s, dv_s=None, counter: int = 0, latency_s: float = 0.0,
@@ -457,7 +469,7 @@ class Stim300Encoder:
             out += bytes(4)
         out += bytes([counter % 256]) + (int(round(latency_s * 1e6)) & 0xFFFF).to_bytes(2, "big")
         crc = crc32_mpeg2(bytes(lay.dummy), crc32_mpeg2(out))
-        return bytes(out) + crc.to_bytes(4, "big")
+        return bytes(out) + crc.to_bytes(4, "big") + self.tail
 
 
 def _i24_py(row: bytes, off: int) -> list[int]:

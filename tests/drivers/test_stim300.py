@@ -206,3 +206,24 @@ def test_status_and_range_agree_between_python_and_numpy_decodes():
     assert a[3].flags == ("gyro_channel_error", "acc_channel_error")
     assert a[0].flags == ("gyro_x_channel", "acc_x_channel", "out_of_range")
     assert a[1].valid and not a[3].valid
+
+
+def test_crlf_termination():
+    dtheta, dv = _random_increments(30, 2000.0, seed=9)
+    enc = Stim300Encoder(datagram=0xA5, crlf=True)
+    data = enc.encode_batch(dtheta, dv)
+    assert data[42:44] == b"\r\n" and len(data) == 30 * 44
+    assert enc.encode(dtheta[0], dv[0], counter=0) == data[:44]
+    bad = bytearray(data)
+    bad[44 * 7 + 43] = 0x00                      # datagram 7 loses its LF
+    whole = Stim300Parser(datagram=0xA5, crlf=True)
+    single = Stim300Parser(datagram=0xA5, crlf=True)
+    a = whole.feed(bytes(bad)) + whole.flush()
+    b = feed_chunks(single, bytes(bad), range(0, len(bad), 44))
+    assert a == b and [s.counter for s in a] == [i for i in range(30) if i != 7]
+    assert whole.counters["missing_crlf"] == 1
+    assert np.abs(np.array([s.dtheta_s for s in a]) - np.delete(dtheta, 7, 0)).max() < 1e-8
+    # without the option, terminated datagrams are still found (the CR LF is garbage)
+    plain = Stim300Parser(datagram=0xA5)
+    assert len(plain.feed(data) + plain.flush()) == 30
+    assert plain.counters["discarded_bytes"] == 60
