@@ -147,6 +147,34 @@ class CoarseAligner:
             self._rows_p.append(p[k])
         self._v, self._p, self._t = v[-1], p[-1], float(t[-1])
 
+    def smoothing_lengths(self, span_s):
+        """Moving-average lengths (decimated samples) used for a span: at most a third of it, so
+        the fit keeps its lever arm."""
+        width = min(self.smoothing_s, span_s / (3.0 * sum(self.SMOOTHING_RATIOS)))
+        lengths = [int(width * r / self.decimation_s) for r in self.SMOOTHING_RATIOS]
+        return [m for m in lengths if m >= 2]
+
+    def sway_heading_sigma(self, sway_amplitude_m, sway_speed_mps, periods_s=(4.0, 20.0)):
+        """Heading error (rad) that a horizontal sway left after the smoothing can cause.
+
+        The residual is the sway amplitude (position form) or speed (velocity form) times the
+        worst gain of the moving-average cascade over the sea's periods, against the heading
+        signal at the end of the span (g cos L w t^3/6, or t^2/2). It dominates early in the
+        coarse phase, when the smoothing is short and the signal small.
+        """
+        t = max(self._t, 1e-3)
+        lengths_s = np.array(self.smoothing_lengths(t), dtype=float) * self.decimation_s
+        freq = 1.0 / np.linspace(periods_s[0], periods_s[1], 161)
+        gain = np.ones_like(freq)
+        for length in lengths_s:
+            gain *= np.abs(np.sinc(freq * length))
+        g_h = earth.gravity(self.lat, self.alt) * abs(np.cos(self.lat)) * earth.RATE
+        if self.form == "position":
+            ratio = sway_amplitude_m * gain.max() / (g_h * t**3 / 6.0)
+        else:
+            ratio = sway_speed_mps * gain.max() / (g_h * t**2 / 2.0)
+        return float(min(ratio, np.pi))
+
     def solve(self, form=None) -> CoarseResult:
         """C_b0^i and its covariance from everything added so far."""
         form = form or self.form
@@ -160,9 +188,7 @@ class CoarseAligner:
             ref, body, order = p_ref, np.asarray(self._rows_p), 1
         # Smooth both sides alike (the rotation commutes with a linear filter); the cascade may
         # take at most a third of the span so the fit keeps its lever arm.
-        width = min(self.smoothing_s, t[-1] / (3.0 * sum(self.SMOOTHING_RATIOS)))
-        lengths = [int(width * r / self.decimation_s) for r in self.SMOOTHING_RATIOS]
-        lengths = [m for m in lengths if m >= 2]
+        lengths = self.smoothing_lengths(t[-1])
         if lengths:
             ref, body = smooth(ref, lengths), smooth(body, lengths)
             t = t[sum(m - 1 for m in lengths):]

@@ -305,10 +305,13 @@ class AlignmentEngine:
             self._start_fine(refs)
 
     def _coarse_cov_n(self, span_s):
-        """Coarse attitude covariance in n, from the configured sensor error model."""
+        """Coarse attitude covariance in n: the sensor error model plus what the sway leaves."""
         fc = self.cfg.fine
-        return coarse_cov_n(self.lat, span_s, fc.gyro_bias_dph * DPH, fc.accel_bias_ug * UG,
-                            fc.arw_dpsh * DEG / 60.0, fc.vrw_ug_rthz * UG, self.alt)
+        cov = coarse_cov_n(self.lat, span_s, fc.gyro_bias_dph * DPH, fc.accel_bias_ug * UG,
+                           fc.arw_dpsh * DEG / 60.0, fc.vrw_ug_rthz * UG, self.alt)
+        sway = self.coarse.sway_heading_sigma(fc.sway_amplitude_m, fc.sway_speed_mps)
+        cov[2, 2] = min(cov[2, 2] + sway**2, np.pi**2)
+        return cov
 
     def _start_fine(self, refs):
         t_s = self.coarse.elapsed
