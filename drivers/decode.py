@@ -112,10 +112,16 @@ def _decode_can_log(parser, path: str, out) -> None:
                     continue
                 _emit(parser.feed_messages(msgs), out)
     else:
+        parser.counters.setdefault("bad_log_lines", 0)
         try:
-            _emit(parser.feed_messages(can.LogReader(path)), out)
-        except Exception:
-            parser.counters.setdefault("bad_log_lines", 0)
+            reader = iter(can.LogReader(path))
+            while True:
+                try:
+                    msg = next(reader)
+                except StopIteration:
+                    break
+                _emit(parser.feed_message(msg), out)
+        except Exception:   # a damaged .asc/.blf: keep what was read, count the failure
             parser.counters["bad_log_lines"] += 1
     _emit(parser.flush(), out)
 

@@ -3,6 +3,8 @@ import re
 import struct
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.framing import counters_balance
 from drivers.octans_stdbin import (BLOCK_SIZES, EXTENDED_NAVIGATION_BLOCKS, EXTERNAL_DATA_BLOCKS,
@@ -212,3 +214,30 @@ def test_false_sync_waiting_frame_released_at_flush():
     assert parser.feed(fake + v4) == []
     out = parser.flush()
     assert len(out) == 1 and out[0].extra["header"]["counter"] == 23
+
+
+ALL_BLOCKS = _all_blocks()
+EXT_NAV_NAMES = {name for _, name, *_ in EXTENDED_NAVIGATION_BLOCKS}
+
+
+@settings(max_examples=150, deadline=None)
+@given(names=st.sets(st.sampled_from(sorted(ALL_BLOCKS)), max_size=20),
+       version=st.sampled_from([2, 3, 4, 5]), counter=st.integers(0, 2 ** 32 - 1),
+       cut=st.integers(0, 2000))
+def test_random_block_sets_round_trip(names, version, counter, cut):
+    if version == 2:
+        names = names - EXT_NAV_NAMES
+    blocks = {n: ALL_BLOCKS[n] for n in names}
+    frame = encode_frame(blocks, version=version, validity_time_100us=counter // 3,
+                         counter=counter)
+    parser = OctansStdbinParser()
+    out = parser.feed(b"IX" + frame[:cut]) + parser.feed(frame[cut:]) + parser.flush()
+    assert len(out) == 1 and parser.counters["unknown_blocks"] == 0
+    s = out[0]
+    assert s.extra["header"]["counter"] == counter
+    assert set(s.extra) - {"header"} == names
+    for name in names:
+        decoded = s.extra[name]
+        assert len(decoded) == len(blocks[name])
+    if "attitude_heading" in names:
+        assert s.pitch_deg == -s.extra["attitude_heading"]["pitch_deg"]

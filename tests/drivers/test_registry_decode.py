@@ -115,3 +115,17 @@ def test_decode_usage_errors(capsys, argv, word):
     code, lines, err = run(capsys, argv)
     assert code == 2 and lines == []
     assert len(err.strip().splitlines()) == 1 and word in err and "Traceback" not in err
+
+
+def test_decode_damaged_blf_keeps_what_was_read(capsys, tmp_path):
+    path = tmp_path / "imu.blf"
+    enc = ImuCanEncoder(variant="classic")
+    with can.Logger(str(path)) as log:
+        for k in range(50):
+            for msg in enc.encode_messages((1e-6, 0, 0), (0, 0, 0.049), k, timestamp=100 + k):
+                log(msg)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2] + b"\xff" * 64)
+    code, lines, _ = run(capsys, ["--driver", "imu-can", str(path)])
+    assert code == 0 and lines[-1]["type"] == "summary"
+    assert lines[-1]["counters"]["samples"] == len(lines) - 1 > 0
