@@ -183,9 +183,15 @@ def build_parser() -> _Parser:
 
     s = sub.add_parser("demo", help="emulated devices on ptys, the full pipeline, live progress")
     s.add_argument("--latitude", type=float, default=85.0, metavar="DEG")
-    s.add_argument("--speed", type=float, default=10.0, metavar="N", help="time acceleration")
-    s.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
-    s.add_argument("--imu", choices=("serial", "can"), default="serial")
+    s.add_argument("--speed", type=float, default=5.0, metavar="N", help="time acceleration (default 5)")
+    s.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds at most (default coarse + fine)")
+    s.add_argument("--imu", choices=("serial", "can"), default="serial",
+                   help="STIM300 on a pty, or the DBC IMU on a virtual CAN bus")
+    s.add_argument("--longitude", type=float, default=10.0, metavar="DEG")
+    s.add_argument("--seed", type=int, default=1, help="simulator seed")
+    s.add_argument("--coarse-s", type=float, default=120.0, metavar="S")
+    s.add_argument("--fine-s", type=float, default=480.0, metavar="S")
     s.set_defaults(func=_demo_entry)
 
     s = sub.add_parser("emulate", help="only the emulated devices, for bench tests")
