@@ -67,8 +67,10 @@ def encode_raw_record(arbitration_id: int, data: bytes, is_fd: bool = False,
 def _as_tuple(msg):
     """(arbitration_id, data, is_fd, timestamp, is_error) from a can.Message or a tuple."""
     if isinstance(msg, tuple):
-        arb, data, is_fd, timestamp = (tuple(msg) + (False, None))[:4]
-        return arb, bytes(data), bool(is_fd), timestamp, False
+        arb, data, *rest = msg
+        is_fd = bool(rest[0]) if rest else False
+        timestamp = rest[1] if len(rest) > 1 else None
+        return arb, bytes(data), is_fd, timestamp, False
     return (msg.arbitration_id, bytes(msg.data), bool(msg.is_fd), msg.timestamp,
             bool(msg.is_error_frame or msg.is_remote_frame))
 

@@ -312,9 +312,10 @@ _POW10F = _POW10.astype(np.float64)   # exact: every 10^k < 2^53
 
 @dataclass
 class Framed:
-    """Sentence candidates of one buffer, in order (see ``frame_sentences``)."""
+    """Sentence candidates of one buffer, in order (see ``frame_sentences``). The per-candidate
+    fields are numpy arrays from ``frame_sentences``, lists from ``frame_sentences_py``."""
 
-    arr: np.ndarray          # the buffer as uint8
+    arr: np.ndarray | None   # the buffer as uint8 (None from the Python framer)
     start: np.ndarray        # index of each candidate's '$'
     stop: np.ndarray         # index of the byte that ended it (CR, LF or the next '$')
     code: np.ndarray         # OK, TOO_LONG, TRUNCATED, NO_STAR, BAD_CHECKSUM, NON_PRINTABLE
