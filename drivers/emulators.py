@@ -84,7 +84,7 @@ class AttitudeArraySource:
 
 # -- encoders -------------------------------------------------------------------------------
 
-def make_frame_encoder(driver: str, config: dict | None = None) -> Callable[[int, object], object]:
+def make_frame_encoder(driver: str, config: dict | None = None) -> Callable:
     """``encode(index, item) -> bytes`` (CAN: a list of (id, data, is_fd)) for one driver.
 
     ``item`` is (t, dtheta_s, dv_s) for IMU drivers, (t, AttitudeSample) for attitude drivers.
