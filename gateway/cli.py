@@ -196,7 +196,7 @@ def build_parser() -> _Parser:
 
     s = sub.add_parser("emulate", help="only the emulated devices, for bench tests")
     s.add_argument("--config", required=True, metavar="FILE")
-    s.set_defaults(func=not_implemented("emulate", "needs drivers.emulators"))
+    s.set_defaults(func=_emulate_entry)
 
     s = sub.add_parser("simulate", help="write a synthetic capture (truth included)")
     s.add_argument("--out", required=True, metavar="FILE.mcap")
@@ -240,6 +240,11 @@ def build_parser() -> _Parser:
 def _demo_entry(args) -> int:
     from gateway import demo
     return demo.main(args)
+
+
+def _emulate_entry(args) -> int:
+    from gateway import emulate
+    return emulate.main(args)
 
 
 def _simulate_entry(args) -> int:

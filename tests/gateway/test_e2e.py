@@ -114,3 +114,31 @@ def test_bad_config_key_exits_2_naming_it(tmp_path):
     assert r.stderr == 'polar-gateway: devices.imu.baudrate: expected an integer, got "fast"\n'
     r = cli("run")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--config" in r.stderr
+
+
+def test_emulate_serves_devices_on_ptys_until_sigterm(tmp_path, port):
+    import serial
+
+    from drivers.stim300 import Stim300Parser
+    devs = PtyDevices(tmp_path, seed=1)
+    cfg = tmp_path / "bench.toml"
+    cfg.write_text(config_text(devs, port))          # the same device tables a gateway uses
+    devs.stop()
+    proc = subprocess.Popen([sys.executable, "-m", "gateway", "emulate", "--config", str(cfg)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [proc.stdout.readline().split("\t") for _ in range(2)]
+        served = {name: (driver, path.strip()) for name, driver, path in lines}
+        assert served["imu"][0] == "stim300" and served["octans"][0] == "octans-nmea"
+        parser, samples = Stim300Parser(rate_hz=200, datagram=0x93), []
+        with serial.Serial(served["imu"][1], 921600, timeout=0.2) as port_:
+            end = time.monotonic() + 3.0
+            while len(samples) < 50 and time.monotonic() < end:
+                samples += parser.feed(port_.read(4096))
+        assert len(samples) >= 50 and parser.counters["crc_errors"] == 0
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(8) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
