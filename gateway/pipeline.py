@@ -16,6 +16,7 @@ import asyncio
 import dataclasses
 import logging
 import queue
+import sys
 import threading
 import time
 from typing import Any, Callable
@@ -27,6 +28,7 @@ from gateway.transports import DeviceTask, parse_can_records
 from gateway.zenoh_io import SCHEMA_ATTITUDE, SCHEMA_IMU, ZenohIO
 
 log = logging.getLogger(__name__)
+SWITCH_INTERVAL_S = 0.0005
 
 
 # ---------------------------------------------------------------- drivers and engine
@@ -254,7 +256,9 @@ class EngineWorker:
         self.busy_s = 0.0
         self._phase = None
         self._restarts = None
-        self._last_state = 0.0
+        self._last_state = 0.0            # clock() of the last state
+        self._last_state_imu_ns = None    # IMU time of the last state
+        self._newest_imu_ns = None
         self.thread = threading.Thread(target=self._run, name="engine", daemon=True)
 
     def start(self) -> None:
@@ -265,6 +269,7 @@ class EngineWorker:
         self.thread.join(5.0)
 
     def _run(self) -> None:
+        _name_os_thread(b"polar-engine")
         while not self.stop_flag.is_set():
             items = self._take()
             t0 = time.perf_counter()
@@ -278,7 +283,7 @@ class EngineWorker:
 
     def _take(self) -> list:
         """Up to `batch` items; waits at most until the next state is due."""
-        timeout = max(0.0, self.period - (self.clock() - self._last_state))
+        timeout = max(0.0, 2.0 * self.period - (self.clock() - self._last_state))
         try:
             items = [self.q.get(timeout=min(timeout, 0.2) or 0.001)]
         except queue.Empty:
@@ -302,6 +307,7 @@ class EngineWorker:
             if kind == "imu":
                 _, t_ns, th, dv, enq = item
                 eng.add_imu(t_ns, th, dv)
+                self._newest_imu_ns = t_ns
                 self.counters["imu_fed"] += 1
             elif kind == "ref":
                 _, t_ns, roll, pitch, heading, speed, enq = item
@@ -311,16 +317,27 @@ class EngineWorker:
                 enq = item[-1]
                 self.counters["restarts_requested"] += 1
                 eng.restart()
+                self._newest_imu_ns = None
             delay = (now - enq) / 1e6
             self.last_queue_delay_ms = delay
             self.max_queue_delay_ms = max(self.max_queue_delay_ms, delay)
 
     def maybe_emit_state(self) -> None:
-        if self.clock() - self._last_state >= self.period:
+        """States follow the data: one as soon as the IMU time has advanced a period since
+        the last (no waiting on a wall-clock tick, which would add up to a period of latency);
+        without IMU data, one every two periods of wall time (waiting, lost device)."""
+        t = self._newest_imu_ns
+        if t is not None and t != self._last_state_imu_ns:
+            last = self._last_state_imu_ns
+            if last is None or t - last >= self.period * 0.999e9 or t < last:
+                self._emit_state()
+                return
+        if self.clock() - self._last_state >= 2.0 * self.period:
             self._emit_state()
 
     def _emit_state(self) -> None:
         self._last_state = self.clock()
+        self._last_state_imu_ns = self._newest_imu_ns
         st = self.engine.state().to_dict()
         self.counters["states"] += 1
         self.on_state(st)
@@ -454,7 +471,6 @@ class Pipeline:
         self._record_out("align/state", st)
         if self.zio is not None:
             self.zio.publish_state(st)
-            self.zio.set_status(self.status())
         self.counters["states_published"] += 1
         if st.get("phase") != self._phase_notified:
             self._phase_notified = st.get("phase")
@@ -517,7 +533,6 @@ class Pipeline:
             self._record_out("health", self.last_health)
             if self.zio is not None:
                 self.zio.publish_health(self.last_health)
-                self.zio.set_status(self.status())
             self.counters["health_published"] += 1
             await asyncio.sleep(period)
 
@@ -534,10 +549,15 @@ class Pipeline:
         """Run until `stop` is set (or SIGTERM/SIGINT with install_signals)."""
         self._loop = asyncio.get_running_loop()
         self.stop_event = stop = stop or asyncio.Event()
+        # the loop thread gives the GIL away on every read and put; with the default 5 ms
+        # switch interval the engine thread could keep it that long before the loop runs again
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         if install_signals:
             import signal
             for sig in (signal.SIGTERM, signal.SIGINT):
                 self._loop.add_signal_handler(sig, stop.set)
+        if self.zio is not None and hasattr(self.zio, "set_status_provider"):
+            self.zio.set_status_provider(self.status)
         if self.worker is not None:
             self.worker.start()
         tasks = [asyncio.create_task(r.task.run(), name=f"device-{n}") for n, r in self.devices.items()]
@@ -562,6 +582,15 @@ class Pipeline:
         await asyncio.gather(*tasks, return_exceptions=True)
         if self.worker is not None:
             await asyncio.to_thread(self.worker.stop)
+
+
+def _name_os_thread(name: bytes) -> None:
+    """Name the OS thread (top -H, /proc/PID/task/*/comm): the engine's CPU is then visible."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(15, name[:15], 0, 0, 0)   # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
 
 
 def _r(v):

@@ -245,31 +245,40 @@ class DeviceTask:
         return link
 
     async def _pump(self, link: Link) -> None:
-        """Read until loss, stall or stop."""
+        """Read until loss, stall or stop. The reads run in their own task with a plain
+        await per read (cheap at kHz rates); this task only checks, a few times per stall
+        period, whether bytes still come."""
+        opened = time.monotonic()
+        reader = asyncio.ensure_future(self._read_loop(link))
         stop_wait = asyncio.ensure_future(self._stop.wait())
+        check = max(0.01, self.dev.stall_s / 5.0)
         try:
-            while not self._stop.is_set():
-                read = asyncio.ensure_future(link.read())
-                done, _ = await asyncio.wait({read, stop_wait}, timeout=self.dev.stall_s,
+            while True:
+                done, _ = await asyncio.wait({reader, stop_wait}, timeout=check,
                                              return_when=asyncio.FIRST_COMPLETED)
-                if read not in done:
-                    read.cancel()
-                    await asyncio.gather(read, return_exceptions=True)
-                    if not self._stop.is_set():
-                        self.counters["stalls"] += 1
-                        self.last_error = f"stalled: no bytes for {self.dev.stall_s:g} s"
-                        self._set_state("stalled", self.last_error)
-                    return
-                try:
-                    data, arrival_ns = read.result()
-                except DeviceLost as exc:
+                if reader in done:
+                    exc = reader.exception()
                     self.counters["losses"] += 1
-                    self.last_error = f"lost: {exc}"
+                    self.last_error = f"lost: {exc}" if exc else "lost: reader ended"
                     self._set_state("lost", self.last_error)
                     return
-                self._deliver(data, arrival_ns)
+                if stop_wait in done:
+                    return
+                quiet = time.monotonic() - max(self.last_data_mono or opened, opened)
+                if quiet > self.dev.stall_s:
+                    self.counters["stalls"] += 1
+                    self.last_error = f"stalled: no bytes for {self.dev.stall_s:g} s"
+                    self._set_state("stalled", self.last_error)
+                    return
         finally:
-            stop_wait.cancel()
+            for t in (reader, stop_wait):
+                t.cancel()
+            await asyncio.gather(reader, stop_wait, return_exceptions=True)
+
+    async def _read_loop(self, link: Link) -> None:
+        while True:
+            data, arrival_ns = await link.read()   # DeviceLost ends the task: _pump sees it
+            self._deliver(data, arrival_ns)
 
     def _deliver(self, data: bytes, arrival_ns: int) -> None:
         self.counters["reads"] += 1

@@ -46,8 +46,20 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _np_default(value: Any) -> Any:
+    """numpy arrays and non-float scalars (json handles float64, a float subclass)."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
 def dumps(payload: dict) -> bytes:
-    return json.dumps(_clean(payload), allow_nan=False, separators=(",", ":")).encode()
+    """Compact JSON. The fast path serialises as is; only a payload that holds NaN or an
+    infinity (rare: JSON has neither) takes the slow path that turns them into null."""
+    text = json.dumps(payload, separators=(",", ":"), default=_np_default)
+    if "NaN" in text or "Infinity" in text:
+        text = json.dumps(_clean(payload), allow_nan=False, separators=(",", ":"))
+    return text.encode()
 
 
 def session_config(zc: ZenohConfig, timestamping: bool = True) -> zenoh.Config:
@@ -88,6 +100,7 @@ class ZenohIO:
         self._sensor_pubs: dict[str, Any] = {}
         self._status_bytes = dumps({"state": None, "health": None})
         self._result_bytes: bytes | None = None
+        self._status_provider = None
         self.counters = {"state": 0, "result": 0, "sensors": 0, "health": 0,
                          "status_queries": 0, "put_errors": 0}
 
@@ -104,9 +117,10 @@ class ZenohIO:
     def _declare(self) -> None:
         s = self.session
         p = self.prefix
+        # express: sent at once, not batched with other messages (latency over throughput)
         self._pub_state = s.declare_publisher(
             f"{p}/align/state", encoding=encoding(SCHEMA_STATE),
-            congestion_control=zenoh.CongestionControl.DROP)
+            congestion_control=zenoh.CongestionControl.DROP, express=True)
         self._pub_health = s.declare_publisher(
             f"{p}/health", encoding=encoding(SCHEMA_HEALTH),
             congestion_control=zenoh.CongestionControl.DROP)
@@ -121,7 +135,7 @@ class ZenohIO:
         zenoh.ext AdvancedSubscribers with history; plain `get` goes to _on_result_query."""
         kwargs = dict(encoding=encoding(SCHEMA_STATE),
                       congestion_control=zenoh.CongestionControl.BLOCK,
-                      priority=zenoh.Priority.DATA_HIGH)
+                      priority=zenoh.Priority.DATA_HIGH, express=True)
         try:
             import zenoh.ext as zext
             return zext.declare_advanced_publisher(
@@ -152,7 +166,9 @@ class ZenohIO:
     # ---- queryables (zenoh threads)
     def _on_status_query(self, query: zenoh.Query) -> None:
         self.counters["status_queries"] += 1
-        query.reply(f"{self.prefix}/status", self._status_bytes, encoding=encoding(SCHEMA_STATUS))
+        provider = self._status_provider
+        data = self._status_bytes if provider is None else dumps(provider())
+        query.reply(f"{self.prefix}/status", data, encoding=encoding(SCHEMA_STATUS))
         query.drop()   # ends the reply stream now instead of at the getter's timeout
 
     def _on_result_query(self, query: zenoh.Query) -> None:
@@ -164,6 +180,11 @@ class ZenohIO:
     # ---- publications (any thread)
     def set_status(self, payload: dict) -> None:
         self._status_bytes = dumps(payload)
+
+    def set_status_provider(self, provider) -> None:
+        """provider() -> the status payload, called on the query's (zenoh) thread: encoding
+        happens per query, not per state. It must only read immutable snapshots."""
+        self._status_provider = provider
 
     def _put(self, pub, payload: dict, counter: str) -> bytes:
         data = dumps(payload)
