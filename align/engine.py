@@ -51,6 +51,7 @@ class EngineConfig:
     imu_mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ref_mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     step_s: float = 2.0                      # filter step (covariance propagation and updates)
+    ref_wait_s: float = 0.5                  # a step waits this long for late reference samples
     converge_level_deg: float = 0.015        # 1-sigma roll/pitch for 'aligned'
     converge_heading_deg: float = 0.05       # 1-sigma heading for 'aligned'
     heading_from_reference: str = "auto"     # auto | always | never (coarse-phase heading)
@@ -72,6 +73,7 @@ class EngineConfig:
             ("step_s", 0.05 <= self.step_s <= 10.0, "must be within [0.05, 10] s"),
             ("heading_from_reference", self.heading_from_reference in HEADING_POLICIES, "auto | always | never"),
             ("gap_bridge_s", self.gap_bridge_s >= 0.0, "must be >= 0"),
+            ("ref_wait_s", 0.0 <= self.ref_wait_s <= 10.0, "must be within [0, 10] s"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -149,7 +151,6 @@ class AlignmentEngine:
         self.result_state = None
         self.coarse_report = None
         self._pending: list[tuple] = []
-        self._pending_n = 0
         self._processed_s = 0.0
         self._next_boundary = self.cfg.step_s
         self._last_step_traj = None
@@ -225,15 +226,11 @@ class AlignmentEngine:
         return rest
 
     def _append(self, t, dt, th, dv):
-        """Queue samples, running a filter step each time the timeline passes a step boundary."""
-        while len(t):
-            if t[0] > self._next_boundary + 1e-9:
-                self._process_step()
-                continue
-            k = int(np.searchsorted(t, self._next_boundary + 1e-9, side="right"))
-            self._pending.append((t[:k], dt[:k], th[:k], dv[:k]))
-            self._pending_n += k
-            t, dt, th, dv = t[k:], dt[k:], th[k:], dv[k:]
+        """Queue samples; run a filter step once the timeline is ref_wait_s past its boundary,
+        so that reference samples still on their way (latency, transmission) are in time."""
+        self._pending.append((t, dt, th, dv))
+        while t[-1] > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
+            self._process_step()
 
     def add_reference(self, t_ns: int, roll_deg, pitch_deg, heading_true_deg=None, speed_vessel_mps=None) -> None:
         """An attitude-reference sample valid at t_ns (latency removed), our signs."""
@@ -267,10 +264,12 @@ class AlignmentEngine:
         t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
         return t, dt, th @ self.mat_bs.T, dv @ self.mat_bs.T
 
-    def _take_pending(self):
-        out = self._pending_arrays()
-        self._pending, self._pending_n = [], 0
-        return out
+    def _take_pending(self, t_end):
+        """The queued samples up to t_end (body frame); later ones stay queued."""
+        t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
+        k = int(np.searchsorted(t, t_end + 1e-9, side="right"))
+        self._pending = [(t[k:], dt[k:], th[k:], dv[k:])] if k < len(t) else []
+        return t[:k], dt[:k], th[:k] @ self.mat_bs.T, dv[:k] @ self.mat_bs.T
 
     def _refs_until(self, t_end):
         out = []
@@ -283,7 +282,9 @@ class AlignmentEngine:
         self._next_boundary += self.cfg.step_s
         if not self._pending:
             return
-        t, dt, th, dv = self._take_pending()
+        t, dt, th, dv = self._take_pending(boundary)
+        if len(t) == 0:
+            return                              # a bridged gap spans this step
         refs = self._refs_until(boundary)
         self._recent_refs.extend(refs)
         if self.phase == "coarse":
@@ -467,7 +468,7 @@ class AlignmentEngine:
 
     def flush(self) -> None:
         """Process every buffered sample now (end of a replay or a test)."""
-        if self._pending:
+        while self._pending:
             self._process_step()
 
 

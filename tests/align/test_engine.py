@@ -175,3 +175,20 @@ def test_sway_aware_model_beats_zero_velocity_in_self_alignment():
         heading[motion] = np.sqrt(np.mean(errs[:, 2] ** 2))
     assert level["sway"] < level["zero"] / 5.0
     assert heading["sway"] < heading["zero"]
+
+
+def test_references_arriving_after_the_imu_are_still_used():
+    """Live order: the IMU sample for time t is read before the OCTANS sample valid at t
+    (latency and transmission); the engine waits ref_wait_s before closing a filter step."""
+    sim = Simulator(S85, 9)
+    eng = AlignmentEngine(make_config(S85))
+    for k in range(1500):                                   # 150 s in 0.1 s blocks
+        t0, t1 = k * 0.1, (k + 1) * 0.1
+        imu = sim.imu(t0, t1)
+        eng.add_imu_batch(EPOCH_NS + np.rint(imu.t * 1e9).astype(np.int64), imu.dtheta_s, imu.dv_s)
+        ref = sim.reference(t0 - 0.1, t0) if k else sim.reference(0.0, 0.0)
+        for j in range(len(ref.t_valid)):
+            eng.add_reference(EPOCH_NS + int(round(ref.t_valid[j] * 1e9)), ref.roll_deg[j], ref.pitch_deg[j],
+                              ref.heading_true_deg[j])
+    assert eng.counters["ref_late"] == 0
+    assert eng.counters["ref_used"] > 200
