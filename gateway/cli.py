@@ -55,7 +55,7 @@ async def _serve(cfg, parsers, engine, time_scale: float = 1.0, on_pipeline=None
         loop.add_signal_handler(sig, stop.set)
     recorder = _open_recorder(cfg)
     try:
-        with ZenohIO(cfg.zenoh) as zio:
+        with _open_zenoh(ZenohIO, cfg.zenoh) as zio:
             pipe = Pipeline(cfg, zio, engine, parsers, time_scale=time_scale, recorder=recorder)
             if on_pipeline is not None:
                 on_pipeline(pipe, stop)
@@ -64,6 +64,22 @@ async def _serve(cfg, parsers, engine, time_scale: float = 1.0, on_pipeline=None
         if recorder is not None:
             recorder.close()
     return EXIT_OK
+
+
+class RuntimeFailure(Exception):
+    """A runtime failure with a one-line message: exit 1."""
+
+
+def _open_zenoh(cls, zc):
+    import zenoh
+    try:
+        return cls(zc).open()
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "Address already in use" in text:
+            raise RuntimeFailure(f"zenoh.listen: {', '.join(zc.listen)}: address already in use "
+                                 "(another gateway running?)") from None
+        raise RuntimeFailure(f"zenoh: cannot open the session: {text.split(' at /')[0]}") from None
 
 
 def _open_recorder(cfg):
@@ -156,17 +172,11 @@ def cmd_status(args) -> int:
     return fail(f"status: no gateway answered on {prefix}/status via {', '.join(connect)}{why}")
 
 
-# ---------------------------------------------------------------- delegated and pending
+# ---------------------------------------------------------------- delegated
 
 def cmd_decode(argv: list[str]) -> int:
     from drivers import decode
     return decode.main(argv)
-
-
-def not_implemented(name: str, needs: str):
-    def run(args) -> int:
-        return fail(f"{name}: not implemented yet ({needs})")
-    return run
 
 
 # ---------------------------------------------------------------- argument parsing
@@ -280,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except ConfigError as exc:
         return fail(str(exc), EXIT_USAGE)
+    except RuntimeFailure as exc:
+        return fail(str(exc))
     except KeyboardInterrupt:
         return EXIT_OK
     except Exception as exc:  # a runtime failure: one line, the traceback only with -vv

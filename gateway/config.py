@@ -91,7 +91,7 @@ class AlignConfig:
     coarse_s: float = 120.0
     fine_s: float = 480.0
     # extensions
-    imu_gap_restart_s: float = 2.0      # an IMU outage longer than this restarts the alignment
+    imu_gap_restart_s: float = 0.5      # an IMU outage longer than this restarts the alignment
     reference_timeout_s: float = 2.0    # reference silent this long: health says "stale"
     restart_after_result: bool = False  # True: start a new alignment after each result
     engine_options: dict = field(default_factory=dict)  # extra EngineConfig fields
@@ -362,7 +362,7 @@ _ALIGN = {
     "method": (_choice(("polar", "conventional", "transversal")), "polar"),
     "coarse_s": (_range(_float, 1.0, 86400.0), 120.0),
     "fine_s": (_range(_float, 0.0, 86400.0), 480.0),
-    "imu_gap_restart_s": (_range(_float, 0.0, 3600.0, lo_open=True), 2.0),
+    "imu_gap_restart_s": (_range(_float, 0.0, 3600.0, lo_open=True), 0.5),
     "reference_timeout_s": (_range(_float, 0.0, 3600.0, lo_open=True), 2.0),
     "restart_after_result": (_bool, False),
     "engine_options": (_table, {}),

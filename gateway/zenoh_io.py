@@ -158,7 +158,7 @@ class ZenohIO:
             self.session = None
 
     def __enter__(self) -> "ZenohIO":
-        return self.open()
+        return self if self.session is not None else self.open()
 
     def __exit__(self, *exc) -> None:
         self.close()

@@ -142,3 +142,19 @@ def test_emulate_serves_devices_on_ptys_until_sigterm(tmp_path, port):
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
+
+
+def test_run_on_a_busy_port_fails_with_one_line(tmp_path):
+    import socket
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        devs = PtyDevices(tmp_path)
+        cfg = tmp_path / "g.toml"
+        cfg.write_text(config_text(devs, busy.getsockname()[1]))
+        try:
+            r = cli("run", "--config", str(cfg))
+        finally:
+            devs.stop()
+    assert r.returncode == 1
+    assert r.stderr.count("\n") == 1 and "address already in use" in r.stderr
