@@ -12,7 +12,6 @@ import threading
 import time
 import tty
 
-import numpy as np
 
 from align.simulator import Scenario, Simulator
 from drivers.octans_nmea import encode_cycle

@@ -1,7 +1,6 @@
 """Across processes: `polar-gateway run` in a subprocess against emulated devices on ptys;
 Zenoh clients in this process and `listen`/`status` subprocesses talk to it over loopback."""
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -6,7 +6,6 @@ import time
 import tty
 
 import can
-import pytest
 
 from gateway.config import DeviceConfig
 from gateway.transports import DeviceTask, can_record, parse_can_records
