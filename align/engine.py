@@ -127,6 +127,9 @@ class AlignmentEngine:
         self.mat_bs = mat_from_euler_deg(cfg.imu_mounting_deg)          # C_s^b
         self.mat_b_ref = mat_from_euler_deg(cfg.ref_mounting_deg)       # C_dev^b
         self.dt_nominal = 1.0 / cfg.imu_rate_hz
+        self._max_nominal_ns = int(1.5 * self.dt_nominal * 1e9)
+        self._max_dtheta = cfg.max_rate_dps * DEG * self.dt_nominal
+        self._max_dv = cfg.max_accel_g * earth.G0 * self.dt_nominal
         self.counters = {k: 0 for k in ("imu_samples", "imu_rejected", "imu_out_of_order", "imu_gaps_bridged",
                                         "restarts", "ref_samples", "ref_rejected", "ref_late", "ref_gated",
                                         "ref_used")}
@@ -151,6 +154,7 @@ class AlignmentEngine:
         self.result_state = None
         self.coarse_report = None
         self._pending: list[tuple] = []
+        self._scalar: list[tuple] = []
         self._processed_s = 0.0
         self._next_boundary = self.cfg.step_s
         self._last_step_traj = None
@@ -163,8 +167,40 @@ class AlignmentEngine:
 
     # ----- input -----------------------------------------------------------------------------
     def add_imu(self, t_ns: int, dtheta_s, dv_s) -> None:
-        """One IMU sample: sensor-frame increments over the interval ending at t_ns."""
-        self.add_imu_batch([t_ns], [dtheta_s], [dv_s])
+        """One IMU sample: sensor-frame increments over the interval ending at t_ns.
+
+        The common case (good sample, nominal interval) stays in plain Python: a live gateway
+        calls this at the IMU rate. Everything else takes the general path of add_imu_batch.
+        """
+        last = self._last_imu_ns
+        try:
+            t_ns = int(t_ns)
+            th = [float(x) for x in dtheta_s]
+            dv = [float(x) for x in dv_s]
+        except (TypeError, ValueError):
+            th = dv = None
+        if (th is None or last is None or len(th) != 3 or len(dv) != 3
+                or not 0 < t_ns - last <= self._max_nominal_ns
+                or not _finite(th) or not _finite(dv)
+                or math.sqrt(th[0] ** 2 + th[1] ** 2 + th[2] ** 2) > self._max_dtheta
+                or math.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2) > self._max_dv):
+            self.add_imu_batch([t_ns], [dtheta_s], [dv_s])
+            return
+        self.counters["imu_samples"] += 1
+        self._last_imu_ns = t_ns
+        t = (t_ns - self.t0_ns) * 1e-9
+        self._scalar.append((t, (t_ns - last) * 1e-9, th, dv))
+        if t > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
+            self._flush_scalar()
+            while t > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
+                self._process_step()
+
+    def _flush_scalar(self):
+        """Move samples queued by add_imu's fast path into the pending arrays."""
+        if self._scalar:
+            t, dt, th, dv = zip(*self._scalar)
+            self._pending.append((np.array(t), np.array(dt), np.array(th), np.array(dv)))
+            self._scalar = []
 
     def add_imu_batch(self, t_ns, dtheta_s, dv_s) -> None:
         """IMU samples in time order: t_ns (n,) int ns, increments (n, 3), sensor frame.
@@ -228,6 +264,7 @@ class AlignmentEngine:
     def _append(self, t, dt, th, dv):
         """Queue samples; run a filter step once the timeline is ref_wait_s past its boundary,
         so that reference samples still on their way (latency, transmission) are in time."""
+        self._flush_scalar()
         self._pending.append((t, dt, th, dv))
         while t[-1] > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
             self._process_step()
@@ -261,11 +298,13 @@ class AlignmentEngine:
     # ----- processing ------------------------------------------------------------------------
     def _pending_arrays(self):
         """The queued samples as arrays, rotated from the sensor into the body frame."""
+        self._flush_scalar()
         t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
         return t, dt, th @ self.mat_bs.T, dv @ self.mat_bs.T
 
     def _take_pending(self, t_end):
         """The queued samples up to t_end (body frame); later ones stay queued."""
+        self._flush_scalar()
         t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
         k = int(np.searchsorted(t, t_end + 1e-9, side="right"))
         self._pending = [(t[k:], dt[k:], th[k:], dv[k:])] if k < len(t) else []
@@ -280,7 +319,7 @@ class AlignmentEngine:
     def _process_step(self):
         boundary = self._next_boundary
         self._next_boundary += self.cfg.step_s
-        if not self._pending:
+        if not self._pending and not self._scalar:
             return
         t, dt, th, dv = self._take_pending(boundary)
         if len(t) == 0:
@@ -429,10 +468,11 @@ class AlignmentEngine:
         else:
             return None
         q = strap.q
-        if self._pending:
+        if self._pending or self._scalar:
             # Extrapolate over the samples not yet in a filter step, without touching the state.
             t, dt, th, dv = self._pending_arrays()
-            q = copy.deepcopy(strap).process(th - bias_g * dt[:, None], dv)[0][-1]
+            # process() rebinds its state, so a shallow copy leaves the filter's strapdown alone.
+            q = copy.copy(strap).process(th - bias_g * dt[:, None], dv)[0][-1]
             t_s = float(t[-1])
         mat_nb = mat_ne @ _mat_ie(t_s) @ mat_right @ mat_from_quat(q)
         return t_s, mat_nb, mat_ne, cov
@@ -468,6 +508,7 @@ class AlignmentEngine:
 
     def flush(self) -> None:
         """Process every buffered sample now (end of a replay or a test)."""
+        self._flush_scalar()
         while self._pending:
             self._process_step()
 
