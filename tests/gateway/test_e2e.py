@@ -157,3 +157,17 @@ def test_run_on_a_busy_port_fails_with_one_line(tmp_path):
             devs.stop()
     assert r.returncode == 1
     assert r.stderr.count("\n") == 1 and "address already in use" in r.stderr
+
+
+def test_run_stops_cleanly_on_sigint(gateway, client):
+    proc, devs, port = gateway
+    c = client(port)
+    live = []
+    tok = c.liveliness().declare_subscriber("e2e/gw/alive", lambda s: live.append(s.kind), history=True)
+    try:
+        assert wait_for(lambda: zenoh.SampleKind.PUT in live)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(8) == 0, proc.stderr.read()
+        assert wait_for(lambda: live[-1] == zenoh.SampleKind.DELETE)
+    finally:
+        tok.undeclare()
