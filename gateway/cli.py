@@ -202,6 +202,8 @@ def build_parser() -> _Parser:
     s.add_argument("--seed", type=int, default=1, help="simulator seed")
     s.add_argument("--coarse-s", type=float, default=120.0, metavar="S")
     s.add_argument("--fine-s", type=float, default=480.0, metavar="S")
+    s.add_argument("--listen", metavar="ENDPOINT",
+                   help="Zenoh endpoint (default tcp/127.0.0.1:7447, or a free port if busy)")
     s.set_defaults(func=_demo_entry)
 
     s = sub.add_parser("emulate", help="only the emulated devices, for bench tests")

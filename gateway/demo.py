@@ -275,7 +275,7 @@ def main(args) -> int:
         return _fail("demo: --latitude must be within [-90, 90]", 2)
     sim = Simulator(Scenario(lat_deg=args.latitude, lon_deg=args.longitude), args.seed)
     duration = args.duration if args.duration else args.coarse_s + args.fine_s
-    endpoint, note = _endpoint()
+    endpoint, note = (args.listen, "") if args.listen else _endpoint()
     devices = Devices(args, duration + 5.0)
     devices.start()
     try:
