@@ -153,7 +153,7 @@ def pct(values: list[float], q: float) -> float | None:
 
 
 def run(rate: float, state_rate: float, duration: float, warmup: float, rss_every: float,
-        publish_every: int, profile: str | None = None) -> dict:
+        publish_every: int, profile: str | None = None, dump: str | None = None) -> dict:
     import zenoh
 
     from gateway.zenoh_io import client_config
@@ -218,11 +218,14 @@ def run(rate: float, state_rate: float, duration: float, warmup: float, rss_ever
         pairs = list(got)
     # imu_time_ns of datagram k is its de-jittered arrival, within tens of us of its write:
     # k is the scheduled slot nearest to it, the latency is measured from its actual write
-    lat = []
+    lat, rows = [], []
     for t_recv, t in pairs:
         k = round((t - start_ns.value) * rate / 1e9)       # slot k is written at start + k / rate
         if 0 <= k < len(written) and written[k]:
             lat.append((t_recv - written[k]) / 1e3)
+            rows.append((k, written[k], t_recv))
+    if dump:
+        Path(dump).write_text("".join(f"{k} {w} {r}\n" for k, w, r in rows))
     return {"imu_rate_hz": rate, "state_rate_hz": state_rate, "sensor_publish_every": publish_every,
             "duration_s": duration, "states": len(lat),
             "latency_us": {"p50": pct(lat, 0.5), "p90": pct(lat, 0.9), "p99": pct(lat, 0.99),
@@ -240,9 +243,10 @@ def main() -> int:
     p.add_argument("--rss-every", type=float, default=10.0)
     p.add_argument("--publish-every", type=int, default=1, help="sensors/imu decimation (0: off)")
     p.add_argument("--profile", metavar="FILE", help="run the gateway under cProfile (main thread)")
+    p.add_argument("--dump", metavar="FILE", help="write 'k write_ns receive_ns' per state")
     a = p.parse_args()
     out = run(a.rate, a.state_rate or a.rate, a.duration, a.warmup, a.rss_every, a.publish_every,
-              a.profile)
+              a.profile, a.dump)
     lat = out["latency_us"]
     if lat["p50"] is not None:
         out["latency_us"] = {k: round(v, 1) for k, v in lat.items()}
