@@ -236,16 +236,26 @@ class _Paced:
             self._close()
             self._open()
 
+    def _due(self, item, index: int, pass_offset_s: float) -> float:
+        """Device time (s since start) at which an item goes out: its own time stamp when the
+        source gives one (a sample leaves at the end of its interval, an OCTANS cycle at its
+        validity time), else its index at the nominal rate."""
+        if isinstance(item, tuple) and item and isinstance(item[0], float):
+            return pass_offset_s + item[0]
+        return index / self.rate_hz
+
     def _run(self) -> None:
-        period = 1.0 / (self.rate_hz * self.speed)
         t0 = time.monotonic()
         index = 0
+        pass_offset_s = 0.0                  # loop mode: each pass continues the timeline
         while not self._stop.is_set():
             emitted = False
+            last_due = pass_offset_s
             for item in self.source:
                 if self._stop.is_set():
                     break
-                delay = t0 + index * period - time.monotonic()
+                last_due = self._due(item, index, pass_offset_s)
+                delay = t0 + last_due / self.speed - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
                 frame = self.encode(index, item)
@@ -259,6 +269,7 @@ class _Paced:
                 self.sent_frames += 1
             if not self.loop or not emitted:
                 break
+            pass_offset_s = last_due + 1.0 / self.rate_hz
         self.done.set()
 
 
