@@ -16,7 +16,6 @@ streaming coarse aligner).
 """
 from __future__ import annotations
 
-import copy
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -29,7 +28,7 @@ from .fine import DEG, DPH, UG, FineAligner, FineConfig, RefSample
 from .navframes import make_frame
 from .rotations import (euler_from_mat, mat_from_euler_deg, mat_from_quat, quat_from_mat,
                         skew)
-from .strapdown import Strapdown
+from .strapdown import Strapdown, propagate_attitude
 
 PHASES = ("waiting", "coarse", "fine", "aligned", "failed")
 HEADING_POLICIES = ("auto", "always", "never")
@@ -155,6 +154,9 @@ class AlignmentEngine:
         self.coarse_report = None
         self._pending: list[tuple] = []
         self._scalar: list[tuple] = []
+        self._pending_count = 0                  # samples in _pending (not counting _scalar)
+        self._probe = None                       # (q, last dtheta, samples integrated, their last time)
+        self._step_sigma = None                  # 1-sigma angles of the last filter step
         self._processed_s = 0.0
         self._next_boundary = self.cfg.step_s
         self._last_step_traj = None
@@ -200,6 +202,7 @@ class AlignmentEngine:
         if self._scalar:
             t, dt, th, dv = zip(*self._scalar)
             self._pending.append((np.array(t), np.array(dt), np.array(th), np.array(dv)))
+            self._pending_count += len(self._scalar)
             self._scalar = []
 
     def add_imu_batch(self, t_ns, dtheta_s, dv_s) -> None:
@@ -266,6 +269,7 @@ class AlignmentEngine:
         so that reference samples still on their way (latency, transmission) are in time."""
         self._flush_scalar()
         self._pending.append((t, dt, th, dv))
+        self._pending_count += len(t)
         while t[-1] > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
             self._process_step()
 
@@ -296,10 +300,21 @@ class AlignmentEngine:
                                     speed_vessel=None if speed_vessel_mps is None else np.asarray(speed_vessel_mps, float)))
 
     # ----- processing ------------------------------------------------------------------------
-    def _pending_arrays(self):
-        """The queued samples as arrays, rotated from the sensor into the body frame."""
+    def _pending_after(self, skip):
+        """The queued samples after the first `skip` (body frame), or None if there are none."""
         self._flush_scalar()
-        t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
+        need = self._pending_count - skip
+        if need <= 0:
+            return None
+        tail = []
+        for block in reversed(self._pending):          # newest first: usually one or two blocks
+            n = len(block[0])
+            tail.append(tuple(x[max(0, n - need):] for x in block))
+            need -= n
+            if need <= 0:
+                break
+        tail.reverse()
+        t, dt, th, dv = (np.concatenate(x) for x in zip(*tail))
         return t, dt, th @ self.mat_bs.T, dv @ self.mat_bs.T
 
     def _take_pending(self, t_end):
@@ -308,6 +323,7 @@ class AlignmentEngine:
         t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
         k = int(np.searchsorted(t, t_end + 1e-9, side="right"))
         self._pending = [(t[k:], dt[k:], th[k:], dv[k:])] if k < len(t) else []
+        self._pending_count = len(t) - k
         return t[:k], dt[:k], th[:k] @ self.mat_bs.T, dv[:k] @ self.mat_bs.T
 
     def _refs_until(self, t_end):
@@ -331,6 +347,20 @@ class AlignmentEngine:
         elif self.phase in ("fine", "aligned"):
             self._fine_step(t, dt, th, dv, refs)
         self._processed_s = float(t[-1])
+        self._probe = None
+        self._step_sigma = self._step_end_sigma()
+        if self.phase == "aligned" and self.result_state is None:
+            self.result_state = self.state()
+
+    def _step_end_sigma(self):
+        """1-sigma angles at the end of the step just run (the covariance only changes at steps)."""
+        if self.phase == "coarse" and self.coarse_solution is not None:
+            mat_ne = self.frame.mat_ne(self.lat, self.lon)
+            mat_nb = mat_ne @ _mat_ie(self._processed_s) @ self.coarse_solution.mat_ib0 @ mat_from_quat(self.strap.q)
+            return self._sigma_deg(mat_nb, self._coarse_cov_n(self.coarse.elapsed), mat_ne)
+        if self.fine is not None and self.phase in ("fine", "aligned"):
+            return self._sigma_deg(self.fine.mat_nb, self.fine.attitude_cov_n(), self.fine.mat_ne)
+        return None
 
     def _coarse_step(self, t, dt, th, dv, refs):
         q, dv_b0 = self.strap.process(th, dv)
@@ -421,12 +451,11 @@ class AlignmentEngine:
 
     def _check_convergence(self, t_s):
         fine_elapsed = t_s - self.fine_start_s
-        sig = self._sigma_deg(self.fine.mat_nb, self.fine.attitude_cov_n(), self.fine.mat_ne)
+        sig = self._step_end_sigma()
         ok = (sig["roll"] <= self.cfg.converge_level_deg and sig["pitch"] <= self.cfg.converge_level_deg
               and sig["heading"] <= self.cfg.converge_heading_deg)
         if ok and fine_elapsed >= self.cfg.fine_min_s:
             self.phase = "aligned"
-            self.result_state = self.state()
         elif fine_elapsed >= self.cfg.fine_s:
             self.phase = "failed"
             self.reason = (f"not converged after {self.cfg.fine_s:g} s of fine alignment "
@@ -453,29 +482,30 @@ class AlignmentEngine:
         return {"roll": float(sig[0]), "pitch": float(sig[1]), "heading": float(min(sig[2], 180.0))}
 
     def _current_attitude(self):
-        """(t_s, C_b^n, C_e^n, cov_n) at the newest IMU sample, or None before a coarse solution."""
+        """(t_s, C_b^n, C_e^n) at the newest IMU sample, or None before a coarse solution."""
         if self.phase == "coarse" and self.coarse_solution is not None:
             strap, t_s = self.strap, self._processed_s
             mat_ne = self.frame.mat_ne(self.lat, self.lon)
             mat_right = self.coarse_solution.mat_ib0
-            cov = self._coarse_cov_n(self.coarse.elapsed)
             bias_g = np.zeros(3)
         elif self.fine is not None and self.phase in ("fine", "aligned"):
             strap, t_s, mat_ne = self.fine.strap, self.fine.t, self.fine.mat_ne
             mat_right = np.eye(3)
-            cov = self.fine.attitude_cov_n()
             bias_g = self.fine.bias_gyro
         else:
             return None
-        q = strap.q
-        if self._pending or self._scalar:
-            # Extrapolate over the samples not yet in a filter step, without touching the state.
-            t, dt, th, dv = self._pending_arrays()
-            # process() rebinds its state, so a shallow copy leaves the filter's strapdown alone.
-            q = copy.copy(strap).process(th - bias_g * dt[:, None], dv)[0][-1]
-            t_s = float(t[-1])
+        # Extrapolate over the samples not yet in a filter step, without touching the state. The
+        # probe keeps what it integrated until the next step, so each call adds only new samples.
+        q, prev, done, t_probe = self._probe or (strap.q, strap.last_dtheta, 0, t_s)
+        tail = self._pending_after(done)
+        if tail is not None:
+            t, dt, th, _ = tail
+            q, prev = propagate_attitude(q, prev, (th - bias_g * dt[:, None]).tolist())
+            done, t_probe = done + len(t), float(t[-1])
+        self._probe = (q, prev, done, t_probe)
+        t_s = t_probe
         mat_nb = mat_ne @ _mat_ie(t_s) @ mat_right @ mat_from_quat(q)
-        return t_s, mat_nb, mat_ne, cov
+        return t_s, mat_nb, mat_ne
 
     def state(self) -> AlignState:
         cfg = self.cfg
@@ -490,7 +520,7 @@ class AlignmentEngine:
         cur = self._current_attitude()
         if cur is None:
             return st
-        t_s, mat_nb, mat_ne, cov = cur
+        t_s, mat_nb, mat_ne = cur
         mat_eb = mat_ne.T @ mat_nb
         mat_Gb = self.mat_Ge_site @ mat_eb
         roll, pitch, hgrid = euler_from_mat(mat_Gb)
@@ -500,7 +530,8 @@ class AlignmentEngine:
         st.heading_grid_deg = math.degrees(hgrid)
         if abs(cfg.lat_deg) <= 89.999:
             st.heading_true_deg = math.degrees(euler_from_mat(self.mat_ge_site @ mat_eb)[2])
-        st.sigma_deg = self._sigma_deg(mat_nb, cov, mat_ne)
+        if self._step_sigma is not None:
+            st.sigma_deg = dict(self._step_sigma)
         if self.fine is not None and self.phase in ("fine", "aligned"):
             st.gyro_bias_dph = (self.fine.bias_gyro / DPH).tolist()
             st.accel_bias_ug = (self.fine.bias_accel / UG).tolist()

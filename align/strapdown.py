@@ -20,6 +20,8 @@ algorithms", JGCD 19(2), 1996.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .rotations import cross, quat_cumprod, quat_from_rotvec, quat_multiply, quat_normalize, quat_rotate
@@ -38,6 +40,11 @@ class Strapdown:
         self.q = quat_normalize(np.asarray(q_b_to_a, dtype=float))
         self._prev_dtheta = None
         self._prev_dv = None
+
+    @property
+    def last_dtheta(self):
+        """The last increment integrated (for the next sample's coning term), or None."""
+        return self._prev_dtheta
 
     def rotate_frame(self, q_a_to_c):
         """Re-express the carried attitude in another non-rotating frame c (q_b_to_c = q_ac q_ba)."""
@@ -72,3 +79,32 @@ class Strapdown:
         self._prev_dtheta = dtheta_b[-1].copy()
         self._prev_dv = dv_b[-1].copy()
         return q_end, dv_a
+
+
+def propagate_attitude(q, prev_dtheta, dthetas):
+    """Attitude only, sample by sample in plain floats: q_b_to_a after the increments dthetas.
+
+    The same coning-corrected update as Strapdown.process, without velocity. It costs a few
+    microseconds a sample, so the engine can extrapolate its published attitude over a handful of
+    new samples at the IMU rate; and being strictly sequential it gives the same bits however
+    the samples are grouped. Returns (q, last dtheta).
+    """
+    w, x, y, z = (float(c) for c in q)
+    px, py, pz = (float(c) for c in prev_dtheta) if prev_dtheta is not None else (None, None, None)
+    for rx, ry, rz in dthetas:
+        ax, ay, az = rx, ry, rz
+        if px is not None:
+            ax, ay, az = (rx + (py * rz - pz * ry) / 12.0, ry + (pz * rx - px * rz) / 12.0,
+                          rz + (px * ry - py * rx) / 12.0)
+        px, py, pz = rx, ry, rz
+        a2 = ax * ax + ay * ay + az * az
+        if a2 < 1e-12:
+            k, c = 0.5 - a2 / 48.0, 1.0 - a2 / 8.0
+        else:
+            a = math.sqrt(a2)
+            k, c = math.sin(0.5 * a) / a, math.cos(0.5 * a)
+        bx, by, bz = k * ax, k * ay, k * az
+        w, x, y, z = (w * c - x * bx - y * by - z * bz, w * bx + x * c + y * bz - z * by,
+                      w * by - x * bz + y * c + z * bx, w * bz + x * by - y * bx + z * c)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return np.array([w / n, x / n, y / n, z / n]), (None if px is None else np.array([px, py, pz]))
