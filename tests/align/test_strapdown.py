@@ -43,3 +43,19 @@ def test_rocking_attitude_and_velocity_follow_the_truth():
     mat_iG = [_truth_mat_ib(sim, t) @ sim.mat_Gb(np.array([t]))[0].T for t in (0.0, 120.0)]
     dv_sway = mat_iG[1] @ vel[1] - mat_iG[0] @ vel[0]
     np.testing.assert_allclose(dv_i.sum(axis=0), v_ref[0] + dv_sway, atol=2e-5)
+
+
+def test_scalar_attitude_propagation_matches_the_batched_strapdown():
+    from align.strapdown import propagate_attitude
+    imu = Simulator(Scenario(), 3).imu(0.0, 3.0)
+    strap = Strapdown()
+    strap.process(imu.dtheta_s[:100], imu.dv_s[:100])
+    q0, prev = strap.q.copy(), strap.last_dtheta
+    strap.process(imu.dtheta_s[100:], imu.dv_s[100:])
+    q, _ = propagate_attitude(q0, prev, imu.dtheta_s[100:].tolist())
+    np.testing.assert_allclose(q, strap.q, atol=1e-14)
+    # grouping does not matter: sample by sample gives the same bits as all at once
+    q_a, p_a = q0, prev
+    for row in imu.dtheta_s[100:].tolist():
+        q_a, p_a = propagate_attitude(q_a, p_a, [row])
+    np.testing.assert_allclose(q_a, q, atol=1e-15)
