@@ -1,4 +1,4 @@
-"""The `polar-gateway` command: run | demo | emulate | simulate | replay | decode | listen | status.
+"""The `polar-gateway` command: run | demo | emulate | simulate | record | replay | decode | listen | status.
 
 Exit codes (interfaces.md): 0 success, 2 usage or configuration error (one line naming the bad
 key or argument, no traceback), 1 runtime failure (one line).
@@ -87,7 +87,8 @@ def _open_recorder(cfg):
         return None
     from gateway.capture import CaptureWriter
     try:
-        return CaptureWriter(cfg.record.path, cfg.source_text)
+        return CaptureWriter(cfg.record.path, cfg.source_text, rotate_bytes=cfg.record.rotate_bytes,
+                             rotate_s=cfg.record.rotate_s or None)
     except OSError as exc:
         raise ConfigError(f"record.path: cannot write {cfg.record.path!r} ({exc.strerror})") from None
 
@@ -220,12 +221,20 @@ def build_parser() -> _Parser:
     s.add_argument("--fine-s", type=float, default=480.0, metavar="S")
     s.set_defaults(func=_simulate_entry)
 
+    s = sub.add_parser("record", help="capture only (no engine): every device's bytes to MCAP")
+    s.add_argument("--config", required=True, metavar="FILE", help="TOML configuration (devices)")
+    s.add_argument("--out", metavar="FILE.mcap", help="output file (default: [record] path)")
+    s.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: at SIGTERM/SIGINT)")
+    s.set_defaults(func=_record_entry)
+
     s = sub.add_parser("replay", help="captured bytes through the same drivers, pipeline and engine")
     s.add_argument("capture", metavar="CAPTURE")
     s.add_argument("--speed", default="max", metavar="1|N|max")
     s.add_argument("--output", metavar="FILE.jsonl")
     s.add_argument("--config", metavar="FILE", help="devices and site (default: the capture's own)")
     s.add_argument("--zenoh", action="store_true", help="also publish on the configuration's Zenoh session")
+    s.add_argument("--prefix", metavar="KEY", help="key prefix of the JSONL and Zenoh output "
+                   "(default: the configuration's [zenoh] prefix)")
     s.set_defaults(func=_replay_entry)
 
     sub.add_parser("decode", help="parse a raw byte file with one driver", add_help=False)
@@ -264,6 +273,11 @@ def _simulate_entry(args) -> int:
         raise UsageError("polar-gateway simulate: --duration must be > 0 and --latitude within [-90, 90]")
     from gateway import simulate
     return simulate.main(args)
+
+
+def _record_entry(args) -> int:
+    from gateway import record
+    return record.main(args)
 
 
 def _replay_entry(args) -> int:

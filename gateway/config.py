@@ -142,6 +142,12 @@ class PipelineConfig:
 @dataclass(frozen=True)
 class RecordConfig:
     path: str = ""
+    rotate_mb: float = 0.0        # start a new file at this size (MB = 10**6 bytes); 0: never
+    rotate_s: float = 0.0         # start a new file this long after the last one opened; 0: never
+
+    @property
+    def rotate_bytes(self) -> int | None:
+        return round(self.rotate_mb * 1e6) if self.rotate_mb > 0 else None
 
 
 @dataclass(frozen=True)
@@ -405,7 +411,9 @@ _PIPELINE = {
     "imu_batch": (_range(_int, 1, 100_000), 20),
 }
 
-_RECORD = {"path": (_str, "")}
+_RECORD = {"path": (_str, ""),
+           "rotate_mb": (_range(_float, 0.0, 1e6), 0.0),
+           "rotate_s": (_range(_float, 0.0, 1e7), 0.0)}
 
 
 def _zenoh(raw: Any) -> ZenohConfig:

@@ -192,7 +192,7 @@ class DeviceRunner:
 
     def _sample(self, s, arrival_ns: int) -> None:
         self.counters["samples"] += 1
-        self.last_sample_mono = time.monotonic()
+        self.last_sample_mono = self.pipeline.clock()
         if self.dev.role == "imu":
             t_ns = self.timeline.place(arrival_ns, s.counter, s.t_sensor, s.latency_s)
         else:
@@ -222,9 +222,12 @@ class DeviceRunner:
         self.counters["published"] += 1
 
     def health(self) -> dict:
-        now = time.monotonic()
+        now = self.pipeline.clock()
         age = None if self.last_sample_mono is None else round(now - self.last_sample_mono, 3)
-        h = {"role": self.dev.role, "driver": self.dev.driver, "link": self.task.health(),
+        link = self.task.health()
+        if self.pipeline.replay:    # no link in a replay: its wall-clock ages mean nothing
+            link["state"], link["state_for_s"], link["last_data_age_s"] = "replay", None, None
+        h = {"role": self.dev.role, "driver": self.dev.driver, "link": link,
              "samples": self.counters, "last_sample_age_s": age,
              "parser": dict(getattr(self.parser, "counters", {})),
              "timesync": self.timeline.clock.stats()}
@@ -365,6 +368,9 @@ class Pipeline:
         self.recorder = recorder      # gateway.capture.CaptureWriter or None (enqueue-only calls)
         self.replay = replay_clock is not None   # replay: synchronous, states on data time
         self._replay_clock = replay_clock
+        # every time in a payload comes from here: the data's time in a replay (byte-identical
+        # replays), the monotonic clock live
+        self.clock: Callable[[], float] = replay_clock or time.monotonic
         self.time_scale = time_scale
         self.openers = openers or {}
         self._t_origin = time.time_ns()
@@ -386,7 +392,7 @@ class Pipeline:
         self._results: list[dict] = []
         self._epochs: dict[str, int] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._started_mono = time.monotonic()
+        self._started_mono: float | None = None if self.replay else time.monotonic()  # replay: set at the first record
         self._phase_notified = None
         self.stop_event: asyncio.Event | None = None
 
@@ -502,18 +508,20 @@ class Pipeline:
         if w is not None:
             lag = None
             if self.last_state and self.last_state.get("imu_time_ns"):
-                lag = round((self.scale_time(time.time_ns()) - self.last_state["imu_time_ns"]) / 1e9, 4)
+                now_ns = round(self._replay_clock() * 1e9) if self.replay else self.scale_time(time.time_ns())
+                lag = round((now_ns - self.last_state["imu_time_ns"]) / 1e9, 4)
+            live = not self.replay      # replay: no queue, so no queue delay
             engine = {"alive": w.thread.is_alive(), "counters": dict(self.engine.counters),
                       "worker": dict(w.counters), "imu_lag_s": lag,
-                      "queue_delay_ms": _r(w.last_queue_delay_ms),
-                      "queue_delay_max_ms": _r(w.max_queue_delay_ms),
+                      "queue_delay_ms": _r(w.last_queue_delay_ms) if live else None,
+                      "queue_delay_max_ms": _r(w.max_queue_delay_ms) if live else None,
                       "busy_s": round(w.busy_s, 3)}
             w.max_queue_delay_ms = 0.0
         zio = None if self.zio is None else dict(self.zio.counters)
         return {
             # replay: the data's time (the wall clock of a replay says nothing about the data)
             "time_ns": round(self._replay_clock() * 1e9) if self.replay else time.time_ns(),
-            "uptime_s": round(time.monotonic() - self._started_mono, 3),
+            "uptime_s": None if self._started_mono is None else round(self.clock() - self._started_mono, 3),
             "phase": None if self.last_state is None else self.last_state.get("phase"),
             "devices": {n: r.health() for n, r in self.devices.items()},
             "pipeline": {"engine_queue": self.q.qsize(), "engine_queue_max": self.q.maxsize,

@@ -7,7 +7,12 @@ replay mode: synchronous, no queue to drop from, states at `state_rate_hz` of *d
 
 Outputs: `--output FILE.jsonl` gets every publication as {"key": ..., "payload": ...} in
 publication order; with `--zenoh` the same messages are also published on the session of the
-configuration's [zenoh] table. `--speed 1|N|max` paces the records (max: as fast as possible).
+configuration's [zenoh] table (`--prefix` replaces its key prefix, so replays do not mix with a
+live gateway). `--speed 1|N|max` paces the records (max: as fast as possible).
+
+Determinism: every time in every payload comes from the data (the records' log_time), never
+from the wall clock, so two replays at `--speed max` write byte-identical JSONL. A capture cut
+short (crash, power cut) replays up to the cut; the summary says `"truncated": true`.
 """
 from __future__ import annotations
 
@@ -82,7 +87,7 @@ def _records(path: Path, cfg_path: str | None):
         can_devs = [d for d in cfg.devices.values() if d.transport == "can"]
         if len(can_devs) != 1:
             raise ConfigError("--config: a CAN log replay needs exactly one CAN device")
-        return cfg, capture.read_can_log(path, can_devs[0].name, can_devs[0].driver)
+        return cfg, capture.read_can_log(path, can_devs[0].name, can_devs[0].driver), lambda: False
     try:
         cap = capture.read_capture(path)
     except (OSError, ValueError) as exc:
@@ -93,15 +98,20 @@ def _records(path: Path, cfg_path: str | None):
         cfg = parse_config_text(cap.config_toml)
     else:
         raise ConfigError(f"{path}: the capture holds no configuration; give --config")
-    return cfg, cap.records()
+    # truncation is known once the records have been read (the streaming fallback finds the cut)
+    return cfg, cap.records(), lambda: cap.truncated
 
 
 def replay(path: str, cfg_path: str | None = None, speed: float | None = None, out=None,
-           zenoh_session: bool = False) -> dict:
-    """Run a capture through the pipeline; returns a summary (last state, result, counters)."""
+           zenoh_session: bool = False, prefix: str | None = None) -> dict:
+    """Run a capture through the pipeline; returns a summary (last state, result, counters,
+    truncation and, when paced, the lateness of the replayed reads)."""
+    import dataclasses
     from gateway import capture
     from gateway.pipeline import Pipeline, build_parsers, make_engine
-    cfg, records = _records(Path(path), cfg_path)
+    cfg, records, truncated = _records(Path(path), cfg_path)
+    if prefix:
+        cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, prefix=prefix.strip("/")))
     parsers, engine = build_parsers(cfg), make_engine(cfg)
     data_time = {"s": 0.0}
     zio = None
@@ -111,7 +121,7 @@ def replay(path: str, cfg_path: str | None = None, speed: float | None = None, o
     try:
         sink = JsonlSink(cfg.zenoh.prefix, out, zio)
         pipe = Pipeline(cfg, sink, engine, parsers, replay_clock=lambda: data_time["s"])
-        n = _play(pipe, records, data_time, speed, capture.pack_can)
+        n, lateness = _play(pipe, records, data_time, speed, capture.pack_can)
         for runner in pipe.devices.values():
             runner.flush()
         engine.flush()
@@ -121,8 +131,19 @@ def replay(path: str, cfg_path: str | None = None, speed: float | None = None, o
     finally:
         if zio is not None:
             zio.close()
-    return {"records": n, "state": pipe.last_state, "result": pipe.results[-1] if pipe.results else None,
-            "publications": sink.counters, "engine": dict(engine.counters)}
+    return {"records": n, "truncated": truncated(), "state": pipe.last_state,
+            "result": pipe.results[-1] if pipe.results else None,
+            "publications": sink.counters, "engine": dict(engine.counters),
+            "lateness_ms": _quantiles(lateness)}
+
+
+def _quantiles(lateness: list[int]) -> dict | None:
+    """p50/p99/max of how late each paced read was handed to its driver, in ms."""
+    if not lateness:
+        return None
+    xs = sorted(lateness)
+    q = lambda p: round(xs[min(len(xs) - 1, int(p * len(xs)))] / 1e6, 4)
+    return {"n": len(xs), "p50": q(0.5), "p99": q(0.99), "max": round(xs[-1] / 1e6, 4)}
 
 
 def _play(pipe, records, data_time: dict, speed: float | None, pack_can) -> int:
@@ -130,18 +151,20 @@ def _play(pipe, records, data_time: dict, speed: float | None, pack_can) -> int:
     next_health = None
     t_first = wall0 = None
     n = 0
+    lateness: list[int] = []
     for rec in records:
         runner = pipe.devices.get(rec.device)
         if runner is None:
             continue                        # a channel the configuration does not use
         if t_first is None:
-            t_first, wall0 = rec.log_time_ns, time.monotonic()
+            t_first, wall0 = rec.log_time_ns, time.monotonic_ns()
             next_health = rec.log_time_ns / 1e9 + health_period
+            pipe._started_mono = rec.log_time_ns / 1e9   # uptime on the data timeline
         data_time["s"] = rec.log_time_ns / 1e9
         if speed is not None:
-            delay = wall0 + (rec.log_time_ns - t_first) / 1e9 / speed - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            due = wall0 + round((rec.log_time_ns - t_first) / speed)
+            _sleep_until(due)
+            lateness.append(time.monotonic_ns() - due)
         data = rec.payload if rec.kind == "serial" else pack_can(rec.payload)
         runner.on_data(data, rec.log_time_ns)
         pipe.worker.maybe_emit_state()
@@ -150,19 +173,34 @@ def _play(pipe, records, data_time: dict, speed: float | None, pack_can) -> int:
             pipe.last_health = pipe.health()
             pipe.zio.publish_health(pipe.last_health)
         n += 1
-    return n
+    return n, lateness
+
+
+def _sleep_until(due_ns: int) -> None:
+    """time.sleep overshoots by ~0.1 ms on Linux: sleep short of the target, then spin the
+    last 0.3 ms, so a paced read is handed on within tens of microseconds of its time."""
+    left = due_ns - time.monotonic_ns()
+    if left > 300_000:
+        time.sleep((left - 300_000) / 1e9)
+    while time.monotonic_ns() < due_ns:
+        pass
 
 
 def main(args) -> int:
     speed = _speed(args.speed)
     out = open(args.output, "w", encoding="utf-8") if args.output else None
     try:
-        summary = replay(args.capture, args.config, speed, out, zenoh_session=args.zenoh)
+        summary = replay(args.capture, args.config, speed, out, zenoh_session=args.zenoh,
+                         prefix=args.prefix)
     finally:
         if out is not None:
             out.close()
     st = summary["state"] or {}
-    print(json.dumps({"records": summary["records"], "phase": st.get("phase"),
-                      "result": summary["result"], "publications": summary["publications"],
-                      "engine": summary["engine"]}), file=sys.stdout)
+    if summary["truncated"]:
+        print(f"polar-gateway replay: {args.capture}: the capture is truncated (crash or power "
+              f"cut?); replayed the {summary['records']} records before the cut", file=sys.stderr)
+    print(json.dumps({"records": summary["records"], "truncated": summary["truncated"],
+                      "phase": st.get("phase"), "result": summary["result"],
+                      "publications": summary["publications"], "engine": summary["engine"],
+                      "lateness_ms": summary["lateness_ms"]}), file=sys.stdout)
     return 0

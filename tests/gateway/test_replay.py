@@ -33,9 +33,9 @@ def test_replay_aligns_against_the_simulators_truth_and_is_deterministic(capture
         assert r.returncode == 0, r.stderr
         outs.append(out.read_bytes())
     lines = [json.loads(x) for x in outs[0].splitlines()]
-    # same capture, same publications (health also carries the wall-clock cost of the replay)
-    same = [[x for x in o.splitlines() if b'/health"' not in x[:40]] for o in outs]
-    assert same[0] == same[1] and len(same[0]) > 14000
+    # same capture, byte-identical output: every time in every payload (health included)
+    # comes from the data timeline, none from the wall clock
+    assert outs[0] == outs[1] and len(outs[0].splitlines()) > 14000
     keys = {x["key"] for x in lines}
     assert keys == {"uuv/uuv1/align/state", "uuv/uuv1/align/result", "uuv/uuv1/health",
                     "uuv/uuv1/sensors/imu", "uuv/uuv1/sensors/octans"}

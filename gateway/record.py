@@ -1,0 +1,104 @@
+"""`polar-gateway record --config FILE --out FILE.mcap`: capture only, for field data collection.
+
+Every configured device's link (gateway.transports, the same reconnecting DeviceTask as `run`)
+hands each read straight to a gateway.capture.CaptureWriter: no parser, no engine, no Zenoh, so
+the recorder costs the reads plus one enqueue per read, and a driver or engine problem cannot
+lose data. The capture is what `run` with `[record] path` writes minus the `out/` channels, and
+`replay` reads it. Rotation comes from `[record] rotate_mb` / `rotate_s`.
+
+SIGTERM or SIGINT (or `--duration`) stops the links, then closes the writer, so the file ends
+with its summary and footer. Exit 0 on a clean stop, 2 on a configuration error, 1 when the
+writer failed (e.g. a full disk; the records before the failure stay readable).
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import sys
+import time
+
+from gateway.config import ConfigError, load_config
+
+
+class Recorder:
+    """The links of a configuration feeding one CaptureWriter."""
+
+    def __init__(self, cfg, writer, openers: dict | None = None):
+        from gateway.transports import DeviceTask
+        self.cfg, self.writer = cfg, writer
+        self.tasks = {}
+        for name, dev in cfg.devices.items():
+            on_data = self._can_handler(dev) if dev.transport == "can" else self._serial_handler(dev)
+            self.tasks[name] = DeviceTask(dev, on_data, opener=(openers or {}).get(name))
+
+    def _serial_handler(self, dev):
+        add, name, driver = self.writer.add_serial, dev.name, dev.driver
+        return lambda data, arrival_ns: add(name, driver, data, arrival_ns)
+
+    def _can_handler(self, dev):
+        from gateway.transports import parse_can_records
+        add, name, driver = self.writer.add_can, dev.name, dev.driver
+
+        def on_data(data: bytes, arrival_ns: int) -> None:
+            # the CAN link delivers packed frames (gateway.transports); one record per frame
+            for ident, flags, payload in parse_can_records(data):
+                add(name, driver, ident, payload, arrival_ns, extended=bool(flags & 1),
+                    remote=bool(flags & 2), error=bool(flags & 4), fd=bool(flags & 8),
+                    brs=bool(flags & 16))
+        return on_data
+
+    async def run(self, stop: asyncio.Event) -> None:
+        tasks = [asyncio.create_task(t.run(), name=f"record-{n}") for n, t in self.tasks.items()]
+        try:
+            await stop.wait()
+        finally:
+            for t in self.tasks.values():
+                t.stop()
+            await asyncio.wait(tasks, timeout=3.0)
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    def summary(self) -> dict:
+        return {"devices": {n: {k: t.counters[k] for k in ("reads", "bytes", "connects", "losses")}
+                            for n, t in self.tasks.items()},
+                "writer": self.writer.stats(), "files": [str(p) for p in self.writer.paths]}
+
+
+async def _record(cfg, out: str, duration_s: float | None) -> dict:
+    from gateway.capture import CaptureWriter
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):       # installed first: an early SIGTERM still
+        loop.add_signal_handler(sig, stop.set)        # closes the file cleanly
+    if duration_s is not None:
+        loop.call_later(duration_s, stop.set)
+    try:
+        writer = CaptureWriter(out, cfg.source_text, rotate_bytes=cfg.record.rotate_bytes,
+                               rotate_s=cfg.record.rotate_s or None)
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write {out!r} ({exc.strerror})") from None
+    rec = Recorder(cfg, writer)
+    t0 = time.monotonic()
+    try:
+        await rec.run(stop)
+    finally:
+        writer.close()          # re-raises a writer failure: exit 1 through cli.main
+    summary = rec.summary()
+    summary["seconds"] = round(time.monotonic() - t0, 3)
+    return summary
+
+
+def main(args) -> int:
+    from gateway.pipeline import build_parsers, make_engine
+    cfg = load_config(args.config)
+    build_parsers(cfg), make_engine(cfg)   # checked as `run` checks them: the capture must replay
+    out = args.out or cfg.record.path
+    if not out:
+        raise ConfigError("--out: no output file (give --out or [record] path)")
+    if args.duration is not None and args.duration <= 0:
+        raise ConfigError("--duration: expected a value > 0")
+    summary = asyncio.run(_record(cfg, out, args.duration))
+    print(json.dumps(summary), file=sys.stdout)
+    return 0
