@@ -194,7 +194,9 @@ def build_parser() -> _Parser:
 
     s = sub.add_parser("demo", help="emulated devices on ptys, the full pipeline, live progress")
     s.add_argument("--latitude", type=float, default=85.0, metavar="DEG")
-    s.add_argument("--speed", type=float, default=5.0, metavar="N", help="time acceleration (default 5)")
+    s.add_argument("--speed", type=float, default=3.0, metavar="N",
+                   help="time acceleration (default 3: the alignment takes about a minute; at higher "
+                        "speeds the host's timing jitter, multiplied by N, shows in the error)")
     s.add_argument("--duration", type=float, default=None, metavar="S",
                    help="simulated seconds at most (default coarse + fine)")
     s.add_argument("--imu", choices=("serial", "can"), default="serial",
