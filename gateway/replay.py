@@ -88,18 +88,25 @@ def _records(path: Path, cfg_path: str | None):
         if len(can_devs) != 1:
             raise ConfigError("--config: a CAN log replay needs exactly one CAN device")
         return cfg, capture.read_can_log(path, can_devs[0].name, can_devs[0].driver), lambda: False
-    try:
-        cap = capture.read_capture(path)
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{path}: not a readable capture ({exc})") from None
+    # a rotated recording (run.mcap -> run.0000.mcap, run.0001.mcap, ...) replays as one stream
+    pieces = [path] if path.exists() else capture.rotated_paths(path)
+    if not pieces:
+        raise ConfigError(f"{path}: no such capture (nor rotated pieces of it)")
+    caps = []
+    for piece in pieces:
+        try:
+            caps.append(capture.read_capture(piece))
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{piece}: not a readable capture ({exc})") from None
     if cfg_path:
         cfg = load_config(cfg_path)
-    elif cap.config_toml:
-        cfg = parse_config_text(cap.config_toml)
+    elif caps[0].config_toml:
+        cfg = parse_config_text(caps[0].config_toml)
     else:
         raise ConfigError(f"{path}: the capture holds no configuration; give --config")
+    records = (rec for cap in caps for rec in cap.records())
     # truncation is known once the records have been read (the streaming fallback finds the cut)
-    return cfg, cap.records(), lambda: cap.truncated
+    return cfg, records, lambda: any(cap.truncated for cap in caps)
 
 
 def replay(path: str, cfg_path: str | None = None, speed: float | None = None, out=None,

@@ -231,3 +231,45 @@ def test_run_with_record_and_replay_publish_the_same_alignment(devices, tmp_path
             assert a["sigma_deg"][k] == pytest.approx(b0["sigma_deg"][k], rel=0.02)
         compared += 1
     assert compared >= 10
+
+
+def test_record_rotates_by_time_and_the_pieces_replay_as_one(devices, tmp_path):
+    cfg = tmp_path / "rot.toml"
+    cfg.write_text(config(devices.imu.port, devices.ref.port, 7447,
+                          extra="[record]\nrotate_s = 1.0\nrotate_mb = 50\n"))
+    out = tmp_path / "rot.mcap"
+    proc = start(["record", "--config", str(cfg), "--out", str(out), "--duration", "3.6"])
+    wait_open(proc, [devices.imu, devices.ref])
+    devices.go()
+    stdout, stderr = proc.communicate(timeout=20)
+    assert proc.returncode == 0, stderr
+    sent = devices.imu.sent_frames
+    pieces = rotated_paths(out)
+    assert not out.exists() and len(pieces) in (3, 4), pieces     # a new file every second
+    assert json.loads(stdout.strip().splitlines()[-1])["files"] == [str(p) for p in pieces]
+    imu_bytes, last_t = 0, 0
+    for i, piece in enumerate(pieces):
+        cap = read_capture(piece)
+        assert not cap.truncated and cap.metadata["file_index"] == str(i)
+        assert cap.config_toml == cfg.read_text()         # each piece replays on its own
+        for rec in cap.records():
+            assert rec.log_time_ns >= last_t              # the pieces continue each other
+            last_t = rec.log_time_ns
+            imu_bytes += len(rec.payload) if rec.device == "imu" else 0
+    # the emulator may still have been sending when --duration ended: what was read is whole
+    assert sent > 500 and imu_bytes % STIM300_BYTES == 0 and sent - 40 <= imu_bytes // STIM300_BYTES <= sent
+    r = replay(out)                                       # the base name: all pieces in order
+    assert r["records"] == sum(sum(1 for _ in read_capture(p).records()) for p in pieces)
+    assert r["engine"]["imu_samples"] == imu_bytes // STIM300_BYTES and not r["truncated"]
+
+
+def test_record_configuration_errors_exit_2(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(config("/dev/null", "/dev/null", 7447, extra="[record]\nrotate_s = -1\n"))
+    r = subprocess.run([sys.executable, "-m", "gateway", "record", "--config", str(cfg), "--out",
+                        str(tmp_path / "x.mcap")], cwd=REPO, capture_output=True, text=True, timeout=20)
+    assert r.returncode == 2 and r.stderr.startswith("polar-gateway: record.rotate_s:"), r.stderr
+    cfg.write_text(config("/dev/null", "/dev/null", 7447))
+    r = subprocess.run([sys.executable, "-m", "gateway", "record", "--config", str(cfg)], cwd=REPO,
+                       capture_output=True, text=True, timeout=20)
+    assert r.returncode == 2 and "--out" in r.stderr and r.stderr.count("\n") == 1
