@@ -228,9 +228,12 @@ def test_speed_1_reproduces_the_captured_timing(tmp_path):
     path = tmp_path / "short.mcap"
     simulate(str(path), duration_s=5.0, seed=6, coarse_s=20.0)
     t0 = time.monotonic()
-    r = cli("replay", str(path), "--speed", "1")
+    r = cli("replay", str(path), "--speed", "1", "--output", str(tmp_path / "paced.jsonl"))
     wall = time.monotonic() - t0
     assert r.returncode == 0, r.stderr
+    # pacing only waits: the output is the one of --speed max, byte for byte
+    assert cli("replay", str(path), "--output", str(tmp_path / "max.jsonl")).returncode == 0
+    assert (tmp_path / "paced.jsonl").read_bytes() == (tmp_path / "max.jsonl").read_bytes()
     late = json.loads(r.stdout.strip().splitlines()[-1])["lateness_ms"]
     assert late["n"] == 1050
     # target p99 <= 1 ms (measured 0.4-0.65 ms with the test suite running beside it); the
