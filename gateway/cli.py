@@ -221,6 +221,13 @@ def build_parser() -> _Parser:
     s.add_argument("--seed", type=int, default=1)
     s.add_argument("--coarse-s", type=float, default=120.0, metavar="S")
     s.add_argument("--fine-s", type=float, default=480.0, metavar="S")
+    s.add_argument("--sea-state", type=float, default=1.0, metavar="K",
+                   help="scale of the rocking motion (0 still, 1 default, 2 twice)")
+    s.add_argument("--gyro-bias-dph", type=float, metavar="DPH", help="gyro bias per axis (default 0.01)")
+    s.add_argument("--accel-bias-ug", type=float, metavar="UG", help="accelerometer bias per axis (default 100)")
+    s.add_argument("--drop-prob", type=float, default=0.0, metavar="P", help="IMU datagrams lost on the link")
+    s.add_argument("--garbage-prob", type=float, default=0.0, metavar="P",
+                   help="random bytes before an IMU datagram")
     s.set_defaults(func=_simulate_entry)
 
     s = sub.add_parser("record", help="capture only (no engine): every device's bytes to MCAP")
@@ -273,6 +280,9 @@ def _emulate_entry(args) -> int:
 def _simulate_entry(args) -> int:
     if args.duration <= 0 or not -90.0 <= args.latitude <= 90.0:
         raise UsageError("polar-gateway simulate: --duration must be > 0 and --latitude within [-90, 90]")
+    if args.sea_state < 0 or not (0 <= args.drop_prob < 1 and 0 <= args.garbage_prob < 1):
+        raise UsageError("polar-gateway simulate: --sea-state must be >= 0, --drop-prob and "
+                         "--garbage-prob within [0, 1)")
     from gateway import simulate
     return simulate.main(args)
 

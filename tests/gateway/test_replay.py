@@ -297,3 +297,38 @@ coarse_s = 30
     for name in ("roll", "pitch"):
         err = st[f"{name}_deg"] - float(truth[f"{name}_deg"][0])
         assert abs(err) < max(0.03, 4 * st["sigma_deg"][name]), (name, err, st["sigma_deg"])
+
+
+def test_simulate_scenario_options_faults_are_counted_and_it_still_aligns(tmp_path):
+    path = tmp_path / "faults.mcap"
+    r = cli("simulate", "--out", str(path), "--duration", "70", "--seed", "4", "--coarse-s", "20",
+            "--fine-s", "200", "--sea-state", "0.5", "--drop-prob", "0.01", "--garbage-prob", "0.01")
+    assert r.returncode == 0, r.stderr
+    faults = json.loads(r.stdout)["faults"]
+    assert faults["dropped"] > 50 and faults["garbage_bursts"] > 50
+    out = tmp_path / "faults.jsonl"
+    assert cli("replay", str(path), "--output", str(out)).returncode == 0
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    parser = [x["payload"] for x in lines if x["key"].endswith("/health")][-1]["devices"]["imu"]["parser"]
+    # every injected fault is seen by the driver: each lost datagram a missing frame, each
+    # garbage burst one resync with exactly its bytes discarded
+    assert parser["missing_frames"] == faults["dropped"]
+    assert parser["resyncs"] == faults["garbage_bursts"]
+    assert parser["discarded_bytes"] == faults["garbage_bytes"]
+    from gateway.capture import read_capture
+    truth = {m.payload["t_host_ns"]: m.payload for m in read_capture(path).json_messages("truth")}
+    result = [x["payload"] for x in lines if x["key"].endswith("/align/result")][0]
+    assert result["phase"] == "aligned"
+    # the scenario the capture was made from, at the result's exact time (its truth channel
+    # agrees with it at the channel's times)
+    from gateway.simulate import scenario
+    sim = Simulator(scenario(sea_state=0.5), seed=4)
+    t0 = next(iter(truth))
+    assert truth[t0]["q_b_to_e"] == pytest.approx(list(sim.truth((t0 - T0_NS) / 1e9)["q_b_to_e"][0]), abs=1e-12)
+    tr = sim.truth((result["imu_time_ns"] - T0_NS) / 1e9)
+    for name, sig in (("roll", "roll"), ("pitch", "pitch"), ("heading_true", "heading")):
+        err = (result[f"{name}_deg"] - float(tr[f"{name}_deg"][0]) + 180) % 360 - 180
+        assert abs(err) < max(0.02, 4 * result["sigma_deg"][sig]), (name, err, result["sigma_deg"])
+    assert "--sea-state" in cli("simulate", "--help").stdout
+    bad = cli("simulate", "--out", str(tmp_path / "x.mcap"), "--drop-prob", "1.5")
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1
