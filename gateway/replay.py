@@ -16,6 +16,7 @@ short (crash, power cut) replays up to the cut; the summary says `"truncated": t
 """
 from __future__ import annotations
 
+import gc
 import json
 import sys
 import time
@@ -153,7 +154,44 @@ def _quantiles(lateness: list[int]) -> dict | None:
     return {"n": len(xs), "p50": q(0.5), "p99": q(0.99), "max": round(xs[-1] / 1e6, 4)}
 
 
+def _prefetched(records, ahead: int = 2_000):
+    """The records, read on their own thread up to `ahead` in advance: a paced replay must not
+    stop for the tens of milliseconds that decompressing and ordering one MCAP chunk takes
+    (that was the 60-95 ms worst lateness of --speed 1 before). `ahead` = 10 s at 200 Hz, far
+    more than one chunk takes to read."""
+    import queue
+    import threading
+    q: queue.Queue = queue.Queue(maxsize=ahead)
+    end = object()
+    failure: list[BaseException] = []
+
+    def read() -> None:
+        try:
+            for rec in records:
+                q.put(rec)
+        except BaseException as exc:   # handed to the consumer, raised there
+            failure.append(exc)
+        finally:
+            q.put(end)
+    threading.Thread(target=read, name="replay-reader", daemon=True).start()
+    # the reader holds the GIL in switch-interval slices: keep them short, as live (pipeline)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    try:
+        while (rec := q.get()) is not end:
+            yield rec
+    finally:
+        sys.setswitchinterval(old)
+    if failure:
+        raise failure[0]
+
+
 def _play(pipe, records, data_time: dict, speed: float | None, pack_can) -> int:
+    if speed is not None:
+        records = _prefetched(records)
+        # a full garbage collection walks every object of the process (tens of ms here): the
+        # ones that exist before playback (modules, engine, parsers) are frozen out of it
+        gc.freeze()
     health_period = 1.0 / pipe.cfg.publish.health_rate_hz
     next_health = None
     t_first = wall0 = None
