@@ -332,3 +332,44 @@ def test_simulate_scenario_options_faults_are_counted_and_it_still_aligns(tmp_pa
     assert "--sea-state" in cli("simulate", "--help").stdout
     bad = cli("simulate", "--out", str(tmp_path / "x.mcap"), "--drop-prob", "1.5")
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1
+
+
+def test_replay_publishes_over_zenoh_under_another_prefix(tmp_path, port, client):
+    import subprocess as sp
+    import zenoh
+    from gateway.simulate import config_toml
+    path = tmp_path / "z.mcap"
+    simulate(str(path), duration_s=4.0, seed=8, coarse_s=20.0)
+    cfg = tmp_path / "z.toml"        # the capture's own devices, a free loopback port
+    cfg.write_text(config_toml(85.0, 10.0, 20.0, 480.0, Scenario().ref_latency_s)
+                   + f'\n[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n')
+    out = tmp_path / "z.jsonl"
+    proc = sp.Popen([sys.executable, "-m", "gateway", "replay", str(path), "--config", str(cfg),
+                     "--speed", "1", "--zenoh", "--prefix", "bench/replay", "--output", str(out)],
+                    cwd=REPO, stdout=sp.PIPE, stderr=sp.PIPE, text=True)
+    got = []
+    try:
+        end = time.monotonic() + 10.0
+        while True:                  # the replay's session listens once it has started
+            try:
+                c = client(port)
+                break
+            except zenoh.ZError:
+                assert time.monotonic() < end and proc.poll() is None
+                time.sleep(0.1)
+        sub = c.declare_subscriber("bench/replay/align/state", zenoh.handlers.RingChannel(10000))
+        while proc.poll() is None:
+            time.sleep(0.05)
+        while (s := sub.try_recv()) is not None:
+            got.append(json.loads(s.payload.to_bytes()))
+        sub.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        stdout, stderr = proc.communicate(timeout=10)
+    assert proc.returncode == 0, stderr
+    published = [json.loads(x)["payload"] for x in out.read_text().splitlines()
+                 if json.loads(x)["key"] == "bench/replay/align/state"]
+    # the subscriber joined during the 4 s of paced replay: it saw a tail of what the JSONL
+    # lists, in the same order and with the same payloads
+    assert len(got) >= 10 and got == published[len(published) - len(got):]
