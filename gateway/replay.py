@@ -115,6 +115,7 @@ def replay(path: str, cfg_path: str | None = None, speed: float | None = None, o
     """Run a capture through the pipeline; returns a summary (last state, result, counters,
     truncation and, when paced, the lateness of the replayed reads)."""
     import dataclasses
+
     from gateway import capture
     from gateway.pipeline import Pipeline, build_parsers, make_engine
     cfg, records, truncated = _records(Path(path), cfg_path)

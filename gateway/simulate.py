@@ -54,6 +54,7 @@ def scenario(lat_deg: float = 85.0, lon_deg: float = 10.0, sea_state: float = 1.
     rocking base (0: still, 1: the default, 2: twice the roll, pitch, yaw, heave, sway);
     the biases replace the default sensor grade's."""
     from dataclasses import replace
+
     from align.simulator import Scenario
     sc = Scenario(lat_deg=lat_deg, lon_deg=lon_deg)
     sc = replace(sc, **{k: getattr(sc, k) * sea_state for k in (

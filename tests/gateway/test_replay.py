@@ -1,9 +1,9 @@
 """simulate -> capture -> replay: the same drivers, timesync and engine as live, deterministic."""
 import json
 import math
-import time
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -245,6 +245,7 @@ def test_speed_1_reproduces_the_captured_timing(tmp_path):
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
 def test_can_logs_from_the_imu_can_encoder_replay_with_config(tmp_path, suffix):
     import can
+
     from drivers.imu_can import ImuCanEncoder
     # .asc keeps the start time to the millisecond, and python-can 4.6.1's ASCWriter writes
     # those milliseconds without zero padding (5 ms -> ".5", read back as 500 ms): start at
@@ -293,7 +294,7 @@ coarse_s = 30
     # stamped at arrival (latency_s 0), a sample is 0.2 ms late: < 0.001 deg of rocking.
     # 30 s of coarse fit leave ~0.01 deg (measured 0.009 roll, 0.006 pitch, sigma 0.006);
     # a 10 s fit left 0.2 deg of sway residual, so 30 s it is
-    truth = sim.truth((st["imu_time_ns"] / 1e9 - epoch))
+    truth = sim.truth(st["imu_time_ns"] / 1e9 - epoch)
     for name in ("roll", "pitch"):
         err = st[f"{name}_deg"] - float(truth[f"{name}_deg"][0])
         assert abs(err) < max(0.03, 4 * st["sigma_deg"][name]), (name, err, st["sigma_deg"])
@@ -336,7 +337,9 @@ def test_simulate_scenario_options_faults_are_counted_and_it_still_aligns(tmp_pa
 
 def test_replay_publishes_over_zenoh_under_another_prefix(tmp_path, port, client):
     import subprocess as sp
+
     import zenoh
+
     from gateway.simulate import config_toml
     path = tmp_path / "z.mcap"
     simulate(str(path), duration_s=4.0, seed=8, coarse_s=20.0)
@@ -366,7 +369,7 @@ def test_replay_publishes_over_zenoh_under_another_prefix(tmp_path, port, client
     finally:
         if proc.poll() is None:
             proc.kill()
-        stdout, stderr = proc.communicate(timeout=10)
+        _, stderr = proc.communicate(timeout=10)
     assert proc.returncode == 0, stderr
     published = [json.loads(x)["payload"] for x in out.read_text().splitlines()
                  if json.loads(x)["key"] == "bench/replay/align/state"]
