@@ -154,13 +154,14 @@ class CoarseAligner:
         lengths = [int(width * r / self.decimation_s) for r in self.SMOOTHING_RATIOS]
         return [m for m in lengths if m >= 2]
 
-    def sway_heading_sigma(self, sway_amplitude_m, sway_speed_mps, periods_s=(4.0, 20.0)):
-        """Heading error (rad) that a horizontal sway left after the smoothing can cause.
+    def sway_sigma(self, sway_amplitude_m, sway_speed_mps, periods_s=(4.0, 20.0)):
+        """(level, heading) errors (rad) that a sway left after the smoothing can cause.
 
         The residual is the sway amplitude (position form) or speed (velocity form) times the
-        worst gain of the moving-average cascade over the sea's periods, against the heading
-        signal at the end of the span (g cos L w t^3/6, or t^2/2). It dominates early in the
-        coarse phase, when the smoothing is short and the signal small.
+        worst gain of the moving-average cascade over the sea's periods, against the signal at
+        the end of the span: gravity (g t^2/2, or g t) for level, the turn of the gravity cone
+        (g cos L w t^3/6, or t^2/2) for heading. Both dominate early in the coarse phase, when
+        the smoothing is short and the signals small.
         """
         t = max(self._t, 1e-3)
         lengths_s = np.array(self.smoothing_lengths(t), dtype=float) * self.decimation_s
@@ -168,12 +169,18 @@ class CoarseAligner:
         gain = np.ones_like(freq)
         for length in lengths_s:
             gain *= np.abs(np.sinc(freq * length))
-        g_h = earth.gravity(self.lat, self.alt) * abs(np.cos(self.lat)) * earth.RATE
+        g = earth.gravity(self.lat, self.alt)
+        g_h = g * abs(np.cos(self.lat)) * earth.RATE
+        # What the nuisance fit leaves of each signal's shape over the span is its lever arm.
+        tt = np.linspace(0.0, t, 64)[:, None]
         if self.form == "position":
-            ratio = sway_amplitude_m * gain.max() / (g_h * t**3 / 6.0)
+            residual = sway_amplitude_m * gain.max()
+            shapes, order = np.hstack([g * tt**2 / 2.0, g_h * tt**3 / 6.0]), 1
         else:
-            ratio = sway_speed_mps * gain.max() / (g_h * t**2 / 2.0)
-        return float(min(ratio, np.pi))
+            residual = sway_speed_mps * gain.max()
+            shapes, order = np.hstack([g * tt, g_h * tt**2 / 2.0]), 0
+        lever = np.max(np.abs(_project_out(tt[:, 0], shapes, order)), axis=0)
+        return float(min(residual / lever[0], np.pi)), float(min(residual / lever[1], np.pi))
 
     def solve(self, form=None) -> CoarseResult:
         """C_b0^i and its covariance from everything added so far."""

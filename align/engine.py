@@ -379,8 +379,10 @@ class AlignmentEngine:
         fc = self.cfg.fine
         cov = coarse_cov_n(self.lat, span_s, fc.gyro_bias_dph * DPH, fc.accel_bias_ug * UG,
                            fc.arw_dpsh * DEG / 60.0, fc.vrw_ug_rthz * UG, self.alt)
-        sway = self.coarse.sway_heading_sigma(fc.sway_amplitude_m, fc.sway_speed_mps)
-        cov[2, 2] = min(cov[2, 2] + sway**2, np.pi**2)
+        level, heading = self.coarse.sway_sigma(fc.sway_amplitude_m, fc.sway_speed_mps)
+        cov[0, 0] += level**2
+        cov[1, 1] += level**2
+        cov[2, 2] = min(cov[2, 2] + heading**2, np.pi**2)
         return cov
 
     def _start_fine(self, refs):
