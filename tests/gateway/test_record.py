@@ -222,6 +222,11 @@ def test_run_with_record_and_replay_publish_the_same_alignment(devices, tmp_path
         assert a["phase"] in (b0["phase"], b1["phase"])
         if not (a["phase"] == b0["phase"] == b1["phase"] == "fine"):
             continue
+        if b0["sigma_deg"] != b1["sigma_deg"]:
+            # A filter step (every 2 s of data; its sigma changes only there) falls between the
+            # two replay states: the estimate jumps there, and a linear interpolation across
+            # the jump says nothing about the live state.
+            continue
         w = (a["imu_time_ns"] - times[i - 1]) / (times[i] - times[i - 1])
         for k in ("roll_deg", "pitch_deg", "heading_true_deg"):
             step = (b1[k] - b0[k] + 180) % 360 - 180
