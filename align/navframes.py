@@ -55,11 +55,6 @@ class NavFrame:
         m[2, :2] = factor * m[row, :2]
         return m
 
-    def heading_offset(self, mat_ne, mat_ge_site):
-        """True azimuth (rad, clockwise) of the frame's north axis, seen at the site."""
-        north_g = mat_ge_site @ mat_ne[1]
-        return np.arctan2(north_g[0], north_g[1])
-
 
 class GridFrame(NavFrame):
     name = "polar"

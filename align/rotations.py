@@ -35,14 +35,6 @@ def unskew(m):
                            m[..., 1, 0] - m[..., 0, 1]], axis=-1)
 
 
-def rot_x(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def rot_z(a):
@@ -117,10 +109,6 @@ def quat_multiply(q, r):
     out[..., 3] = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
     return out
 
-
-def quat_conj(q):
-    q = np.asarray(q, dtype=float)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def quat_normalize(q):
@@ -219,10 +207,3 @@ def quat_cumprod(q):
         out[step:] = quat_multiply(out[:-step], out[step:])
         step *= 2
     return quat_normalize(out)
-
-
-def orthonormalize(m):
-    """The rotation matrix nearest to m (SVD polar factor)."""
-    u, _, vt = np.linalg.svd(np.asarray(m, dtype=float))
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
