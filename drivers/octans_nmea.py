@@ -439,7 +439,6 @@ def _bulk_standard(arr, start, stop, outcome, keys, cols, valid) -> None:
     """
     if start.size == 0:
         return
-    n = arr.size
     # Candidates that reached here span >= 5 bytes, so start + 7 <= n + 2: pad, never clip.
     padded = np.concatenate([arr, np.zeros(24, np.uint8)])
 

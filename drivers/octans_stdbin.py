@@ -234,15 +234,20 @@ class OctansStdbinParser(ByteFramer):
             return self._reject("bad_size")
         if avail < size:
             return NEED_MORE
-        if checksum(buf[pos:pos + size - 4]) != int.from_bytes(buf[pos + size - 4:pos + size],
-                                                                "big"):
-            self.counters["checksum_errors"] += 1
+        if not self._checksum_ok(buf, pos, size):
             return REJECT
         blocks, complete = decode_blocks(buf, pos, header)
         if not complete:
             self.counters["unknown_blocks"] += 1
         out.append(self._sample(header, blocks))
         return size
+
+    def _checksum_ok(self, buf, pos, size) -> bool:
+        """The u32 byte sum before the last four bytes equals them; a mismatch is counted."""
+        if checksum(buf[pos:pos + size - 4]) == int.from_bytes(buf[pos + size - 4:pos + size], "big"):
+            return True
+        self.counters["checksum_errors"] += 1
+        return False
 
     def _try_answer(self, buf, pos, avail):
         if buf[pos + 2] not in ANSWER_VERSIONS:
@@ -252,9 +257,7 @@ class OctansStdbinParser(ByteFramer):
             return self._reject("bad_size")
         if avail < size:
             return NEED_MORE
-        if checksum(buf[pos:pos + size - 4]) != int.from_bytes(buf[pos + size - 4:pos + size],
-                                                                "big"):
-            self.counters["checksum_errors"] += 1
+        if not self._checksum_ok(buf, pos, size):
             return REJECT
         self.counters["answers"] += 1
         self.answers.append(bytes(buf[pos + ANSWER_HEADER_LEN:pos + size - 4]))

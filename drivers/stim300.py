@@ -181,24 +181,22 @@ class Stim300Parser(ByteFramer):
         return rows if ok.all() else int(np.argmin(ok))
 
     # -- decoding ----------------------------------------------------------------------------
+    def _frames(self, data: bytes) -> list[bytes]:
+        """Append data to the buffer and take out every complete, validated run of datagrams."""
+        self.counters["bytes"] += len(data)
+        buf = self._buf
+        buf += data
+        chunks: list[bytes] = []
+        pos = self._scan(buf, 0, chunks)
+        del buf[:pos]
+        return chunks
+
     def feed_arrays(self, data: bytes) -> dict[str, np.ndarray]:
         """Like ``feed`` but returns column arrays (the vectorised bulk path)."""
-        self.counters["bytes"] += len(data)
-        buf = self._buf
-        buf += data
-        chunks: list[bytes] = []
-        pos = self._scan(buf, 0, chunks)
-        del buf[:pos]
-        return self._decode(chunks)
+        return self._decode(self._frames(data))
 
     def feed(self, data: bytes) -> list[ImuSample]:
-        self.counters["bytes"] += len(data)
-        buf = self._buf
-        buf += data
-        chunks: list[bytes] = []
-        pos = self._scan(buf, 0, chunks)
-        del buf[:pos]
-        return self._finish(chunks)
+        return self._finish(self._frames(data))
 
     def _finish(self, out: list) -> list[ImuSample]:
         # numpy costs ~100 us per call whatever the size: a few datagrams (the live case, one
