@@ -26,8 +26,8 @@ from . import earth
 from .coarse import CoarseAligner, coarse_cov_n, heading_bound
 from .fine import DEG, DPH, UG, FineAligner, FineConfig, RefSample
 from .navframes import make_frame
-from .rotations import (euler_from_mat, mat_from_euler_deg, mat_from_quat, quat_from_mat,
-                        skew)
+from .rotations import (cross, euler_from_mat, mat_from_euler_deg, mat_from_quat, quat_cumprod,
+                        quat_from_mat, skew)
 from .strapdown import Strapdown, propagate_attitude
 
 PHASES = ("waiting", "coarse", "fine", "aligned", "failed")
@@ -141,6 +141,8 @@ class AlignmentEngine:
     # ----- life cycle ------------------------------------------------------------------------
     def _start(self, t0_ns):
         """(Re)start the alignment with the inertial epoch at t0_ns (None: at the next sample)."""
+        if getattr(self, "_marks", None):
+            self._resolve_marks()              # states asked for before the restart
         self.t0_ns = t0_ns
         self.phase = "waiting"
         self.strap = Strapdown()
@@ -160,6 +162,7 @@ class AlignmentEngine:
         self._processed_s = 0.0
         self._next_boundary = self.cfg.step_s
         self._last_step_traj = None
+        self._marks: list[tuple] = []            # add_block: states asked for, not yet computed
 
     def restart(self):
         """Start a new alignment from the next IMU sample (operator request)."""
@@ -181,7 +184,7 @@ class AlignmentEngine:
             dv = [float(x) for x in dv_s]
         except (TypeError, ValueError):
             th = dv = None
-        if (th is None or last is None or len(th) != 3 or len(dv) != 3
+        if (th is None or last is None or self.t0_ns is None or len(th) != 3 or len(dv) != 3
                 or not 0 < t_ns - last <= self._max_nominal_ns
                 or not _finite(th) or not _finite(dv)
                 or math.sqrt(th[0] ** 2 + th[1] ** 2 + th[2] ** 2) > self._max_dtheta
@@ -273,6 +276,95 @@ class AlignmentEngine:
         while t[-1] > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
             self._process_step()
 
+    def add_block(self, t_ns, dtheta_s, dv_s, events=()) -> list[tuple[AlignState, int]]:
+        """IMU samples with reference samples, restarts and state requests between them.
+
+        events: (k, item) in stream order, k = how many of the block's IMU samples come before
+        the item; item is ("ref", t_ns, roll, pitch, heading, speed), ("restart",) or
+        ("state",). Returns (state, restarts so far) for each state asked for, in order: what
+        add_imu_batch / add_reference / restart / state() called in that order give (replay
+        feeds whole seconds of a capture this way).
+
+        A clean block (every sample good, in order, no gap, engine running) is validated once,
+        and its states get their attitude later, all those of one filter interval together
+        (_resolve_marks: one vectorised propagation): the last ``unresolved_states`` of the
+        states returned so far are completed at the next filter step or by resolve_states().
+        Their attitude equals state()'s to rounding (~1e-13 deg).
+        """
+        t_ns = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        th = np.asarray(dtheta_s, dtype=float).reshape(len(t_ns), 3)
+        dv = np.asarray(dv_s, dtype=float).reshape(len(t_ns), 3)
+        if not self._clean_block(t_ns, th, dv, events):
+            self.resolve_states()        # the unresolved states stay the last ones returned
+            return self._block_in_order(t_ns, th, dv, events)
+        self.counters["imu_samples"] += len(t_ns)
+        t = (t_ns - self.t0_ns) * 1e-9
+        dt = np.diff(t_ns, prepend=self._last_imu_ns) * 1e-9
+        states: list = []
+        done = 0
+        for k, item in events:
+            if k > done:
+                self._append_clean(t[done:k], dt[done:k], th[done:k], dv[done:k], t_ns[k - 1])
+                done = k
+            if item[0] == "ref":
+                self.add_reference(*item[1:])
+            else:
+                st = self._state_shell(self._last_imu_ns)
+                self._fill_step_fields(st)
+                self._marks.append((self._pending_count, st))
+                states.append((st, self.counters["restarts"]))
+        if done < len(t_ns):
+            self._append_clean(t[done:], dt[done:], th[done:], dv[done:], t_ns[-1])
+        return states
+
+    @property
+    def unresolved_states(self) -> int:
+        """How many of the states add_block returned still wait for their attitude."""
+        return len(self._marks)
+
+    def resolve_states(self) -> None:
+        """Complete the states add_block returned (their attitude) now."""
+        if self._marks:
+            self._resolve_marks()
+
+    def _clean_block(self, t_ns, th, dv, events) -> bool:
+        """Every sample good, in order and at most 1.5 periods after the one before (no
+        bridging, no restart), the engine past 'waiting', no restart requested."""
+        if self.t0_ns is None or self._last_imu_ns is None or self.phase == "waiting" or self._scalar:
+            return False
+        if any(item[0] == "restart" for _, item in events):
+            return False
+        if len(t_ns) == 0:
+            return True
+        nominal = self.dt_nominal
+        with np.errstate(invalid="ignore"):
+            ok = (np.isfinite(th).all() and np.isfinite(dv).all()
+                  and (np.linalg.norm(th, axis=1) <= self.cfg.max_rate_dps * DEG * nominal).all()
+                  and (np.linalg.norm(dv, axis=1) <= self.cfg.max_accel_g * earth.G0 * nominal).all())
+        steps = np.diff(t_ns, prepend=self._last_imu_ns)
+        return bool(ok and steps.min() > 0 and (steps * 1e-9).max() <= 1.5 * nominal)
+
+    def _block_in_order(self, t_ns, th, dv, events) -> list[tuple[AlignState, int]]:
+        """The general path of add_block: the calls it stands for, one after the other."""
+        states, done = [], 0
+        for k, item in events:
+            if k > done:
+                self.add_imu_batch(t_ns[done:k], th[done:k], dv[done:k])
+                done = k
+            if item[0] == "ref":
+                self.add_reference(*item[1:])
+            elif item[0] == "restart":
+                self.restart()
+            else:
+                states.append((self.state(), self.counters["restarts"]))
+        if done < len(t_ns):
+            self.add_imu_batch(t_ns[done:], th[done:], dv[done:])
+        return states
+
+    def _append_clean(self, t, dt, th, dv, last_ns):
+        self._last_imu_ns = int(last_ns)
+        self._append(t, dt, th, dv)
+
     def add_reference(self, t_ns: int, roll_deg, pitch_deg, heading_true_deg=None, speed_vessel_mps=None) -> None:
         """An attitude-reference sample valid at t_ns (latency removed), our signs."""
         self.counters["ref_samples"] += 1
@@ -317,10 +409,16 @@ class AlignmentEngine:
         t, dt, th, dv = (np.concatenate(x) for x in zip(*tail))
         return t, dt, th @ self.mat_bs.T, dv @ self.mat_bs.T
 
+    def _merge_pending(self):
+        """The queued samples as one block (they arrive in many small ones)."""
+        self._flush_scalar()
+        if len(self._pending) > 1:
+            self._pending = [tuple(np.concatenate(x) for x in zip(*self._pending))]
+
     def _take_pending(self, t_end):
         """The queued samples up to t_end (body frame); later ones stay queued."""
-        self._flush_scalar()
-        t, dt, th, dv = (np.concatenate(x) for x in zip(*self._pending))
+        self._merge_pending()
+        t, dt, th, dv = self._pending[0]
         k = int(np.searchsorted(t, t_end + 1e-9, side="right"))
         self._pending = [(t[k:], dt[k:], th[k:], dv[k:])] if k < len(t) else []
         self._pending_count = len(t) - k
@@ -333,6 +431,9 @@ class AlignmentEngine:
         return out
 
     def _process_step(self):
+        if self._marks:
+            self._merge_pending()
+            self._resolve_marks()               # states asked for before this step changes them
         boundary = self._next_boundary
         self._next_boundary += self.cfg.step_s
         if not self._pending and not self._scalar:
@@ -485,17 +586,10 @@ class AlignmentEngine:
 
     def _current_attitude(self):
         """(t_s, C_b^n, C_e^n) at the newest IMU sample, or None before a coarse solution."""
-        if self.phase == "coarse" and self.coarse_solution is not None:
-            strap, t_s = self.strap, self._processed_s
-            mat_ne = self.frame.mat_ne(self.lat, self.lon)
-            mat_right = self.coarse_solution.mat_ib0
-            bias_g = np.zeros(3)
-        elif self.fine is not None and self.phase in ("fine", "aligned"):
-            strap, t_s, mat_ne = self.fine.strap, self.fine.t, self.fine.mat_ne
-            mat_right = np.eye(3)
-            bias_g = self.fine.bias_gyro
-        else:
+        base = self._attitude_base()
+        if base is None:
             return None
+        strap, t_s, mat_ne, mat_right, bias_g = base
         # Extrapolate over the samples not yet in a filter step, without touching the state. The
         # probe keeps what it integrated until the next step, so each call adds only new samples.
         q, prev, done, t_probe = self._probe or (strap.q, strap.last_dtheta, 0, t_s)
@@ -505,18 +599,69 @@ class AlignmentEngine:
             q, prev = propagate_attitude(q, prev, (th - bias_g * dt[:, None]).tolist())
             done, t_probe = done + len(t), float(t[-1])
         self._probe = (q, prev, done, t_probe)
-        t_s = t_probe
-        mat_nb = mat_ne @ _mat_ie(t_s) @ mat_right @ mat_from_quat(q)
-        return t_s, mat_nb, mat_ne
+        mat_nb = mat_ne @ _mat_ie(t_probe) @ mat_right @ mat_from_quat(q)
+        return t_probe, mat_nb, mat_ne
+
+    def _resolve_marks(self):
+        """Give the states add_block was asked for since the last filter step their attitude,
+        together: the step's attitude propagated over the samples that were queued when each
+        was asked for (what state() does one at a time), in one vectorised propagation."""
+        marks, self._marks = self._marks, []
+        base = self._attitude_base() if self.phase != "failed" else None
+        if base is None:
+            return
+        strap, t_s, mat_ne, mat_right, bias_g = base
+        need = max(npend for npend, _ in marks)
+        qs, ts = strap.q[None, :], np.array([t_s])
+        if need:
+            t, dt, th, _ = self._pending_after(0)
+            t, dt, th = t[:need], dt[:need], th[:need]
+            qs = np.concatenate([qs, _propagate_all(strap.q, strap.last_dtheta, th - bias_g * dt[:, None])])
+            ts = np.concatenate([ts, t])
+        rows = np.array([npend for npend, _ in marks])
+        mat_nb = mat_ne @ _mat_ie_stack(ts[rows]) @ mat_right @ mat_from_quat(qs[rows])
+        mat_eb = mat_ne.T @ mat_nb
+        mat_Gb = self.mat_Ge_site @ mat_eb
+        roll, pitch, hgrid = (np.degrees(a).tolist() for a in euler_from_mat(mat_Gb))
+        q_e, q_G = quat_from_mat(mat_eb).tolist(), quat_from_mat(mat_Gb).tolist()
+        htrue = [None] * len(marks)
+        if abs(self.cfg.lat_deg) <= 89.999:
+            htrue = np.degrees(euler_from_mat(self.mat_ge_site @ mat_eb)[2]).tolist()
+        for j, (_, st) in enumerate(marks):
+            st.q_b_to_e, st.q_b_to_G = q_e[j], q_G[j]
+            st.roll_deg, st.pitch_deg, st.heading_grid_deg = roll[j], pitch[j], hgrid[j]
+            st.heading_true_deg = htrue[j]
+
+    def _attitude_base(self):
+        """(strapdown, its time, C_e^n, right factor, gyro bias) the attitude is propagated
+        from, or None before a coarse solution."""
+        if self.phase == "coarse" and self.coarse_solution is not None:
+            return (self.strap, self._processed_s, self.frame.mat_ne(self.lat, self.lon),
+                    self.coarse_solution.mat_ib0, np.zeros(3))
+        if self.fine is not None and self.phase in ("fine", "aligned"):
+            return self.fine.strap, self.fine.t, self.fine.mat_ne, np.eye(3), self.fine.bias_gyro
+        return None
+
+    def _state_shell(self, last_imu_ns) -> AlignState:
+        """The state's fields that need no attitude."""
+        cfg = self.cfg
+        return AlignState(phase=self.phase, method=cfg.method, imu_time_ns=last_imu_ns,
+                          elapsed_s=0.0 if self.t0_ns is None or last_imu_ns is None
+                          else (last_imu_ns - self.t0_ns) * 1e-9,
+                          lat_deg=cfg.lat_deg, lon_deg=cfg.lon_deg, grid_angle_deg=math.degrees(self.sigma),
+                          converged=self.phase == "aligned", heading_source=self.heading_source,
+                          coarse_form=cfg.coarse_form, reason=self.reason)
+
+    def _fill_step_fields(self, st: AlignState) -> None:
+        """Sigma and biases: they change only at filter steps."""
+        if self._step_sigma is not None:
+            st.sigma_deg = dict(self._step_sigma)
+        if self.fine is not None and self.phase in ("fine", "aligned"):
+            st.gyro_bias_dph = (self.fine.bias_gyro / DPH).tolist()
+            st.accel_bias_ug = (self.fine.bias_accel / UG).tolist()
 
     def state(self) -> AlignState:
-        cfg = self.cfg
-        st = AlignState(phase=self.phase, method=cfg.method, imu_time_ns=self._last_imu_ns,
-                        elapsed_s=0.0 if self.t0_ns is None or self._last_imu_ns is None
-                        else (self._last_imu_ns - self.t0_ns) * 1e-9,
-                        lat_deg=cfg.lat_deg, lon_deg=cfg.lon_deg, grid_angle_deg=math.degrees(self.sigma),
-                        converged=self.phase == "aligned", heading_source=self.heading_source,
-                        coarse_form=cfg.coarse_form, reason=self.reason)
+        st = self._state_shell(self._last_imu_ns)
         if self.phase == "failed":
             return st
         cur = self._current_attitude()
@@ -530,13 +675,9 @@ class AlignmentEngine:
         st.q_b_to_G = quat_from_mat(mat_Gb).tolist()
         st.roll_deg, st.pitch_deg = math.degrees(roll), math.degrees(pitch)
         st.heading_grid_deg = math.degrees(hgrid)
-        if abs(cfg.lat_deg) <= 89.999:
+        if abs(self.cfg.lat_deg) <= 89.999:
             st.heading_true_deg = math.degrees(euler_from_mat(self.mat_ge_site @ mat_eb)[2])
-        if self._step_sigma is not None:
-            st.sigma_deg = dict(self._step_sigma)
-        if self.fine is not None and self.phase in ("fine", "aligned"):
-            st.gyro_bias_dph = (self.fine.bias_gyro / DPH).tolist()
-            st.accel_bias_ug = (self.fine.bias_accel / UG).tolist()
+        self._fill_step_fields(st)
         return st
 
     def flush(self) -> None:
@@ -544,6 +685,7 @@ class AlignmentEngine:
         self._flush_scalar()
         while self._pending:
             self._process_step()
+        self.resolve_states()
 
 
 def _mat_from_euler_scalar(r, p, h):
@@ -552,6 +694,36 @@ def _mat_from_euler_scalar(r, p, h):
     return np.array([[ch * cr + sh * sp * sr, sh * cp, ch * sr - sh * sp * cr],
                      [-sh * cr + ch * sp * sr, ch * cp, -sh * sr - ch * sp * cr],
                      [-cp * sr, sp, cp * cr]])
+
+
+def _propagate_all(q, prev_dtheta, dthetas):
+    """The attitude after each of the increments dthetas (n, 3): strapdown.propagate_attitude's
+    coning-corrected update, vectorised, every intermediate kept (n, 4). One scan instead of n
+    Python steps; equal to the sequential result to rounding."""
+    th = np.asarray(dthetas, dtype=float)
+    before = np.concatenate([[prev_dtheta if prev_dtheta is not None else th[0]], th[:-1]])
+    a = th + cross(before, th) / 12.0
+    if prev_dtheta is None:
+        a[0] = th[0]
+    a2 = np.einsum("ij,ij->i", a, a)
+    big = a2 >= 1e-12
+    half = 0.5 * np.sqrt(a2)
+    k = np.where(big, np.sin(half) / np.where(big, 2.0 * half, 1.0), 0.5 - a2 / 48.0)
+    c = np.where(big, np.cos(half), 1.0 - a2 / 8.0)
+    steps = np.concatenate([np.asarray(q, dtype=float)[None, :],
+                            np.column_stack([c, k[:, None] * a])])
+    return quat_cumprod(steps)[1:]
+
+
+def _mat_ie_stack(t_s):
+    """C_i^e at each of the times t_s (n,): a stack (n, 3, 3)."""
+    a = earth.RATE * np.asarray(t_s, dtype=float)
+    out = np.zeros(a.shape + (3, 3))
+    out[:, 0, 0] = out[:, 1, 1] = np.cos(a)
+    out[:, 0, 1] = np.sin(a)
+    out[:, 1, 0] = -out[:, 0, 1]
+    out[:, 2, 2] = 1.0
+    return out
 
 
 def _mat_ie(t_s):

@@ -14,6 +14,8 @@ representations", J. Astronaut. Sci. 41(4), 1993.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -162,28 +164,47 @@ def mat_from_quat(q):
 
 
 def quat_from_mat(m):
-    """q_b_to_a (w >= 0) from C_b^a, Shepperd's method (stable for every rotation)."""
+    """q_b_to_a (w >= 0) from C_b^a, Shepperd's method (stable for every rotation).
+
+    Vectorised over a stack: every matrix takes the branch of its largest of (trace, diagonal),
+    as the scalar method does, so the results do not depend on the stack they are in."""
     m = np.asarray(m, dtype=float)
-    flat = m.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for i, c in enumerate(flat):
-        tr = c[0, 0] + c[1, 1] + c[2, 2]
-        cand = np.array([tr, c[0, 0], c[1, 1], c[2, 2]])
-        k = int(np.argmax(cand))
-        if k == 0:
-            w = 0.5 * np.sqrt(1.0 + tr)
-            q = [w, (c[2, 1] - c[1, 2]) / (4 * w), (c[0, 2] - c[2, 0]) / (4 * w), (c[1, 0] - c[0, 1]) / (4 * w)]
-        elif k == 1:
-            x = 0.5 * np.sqrt(1.0 + 2 * c[0, 0] - tr)
-            q = [(c[2, 1] - c[1, 2]) / (4 * x), x, (c[0, 1] + c[1, 0]) / (4 * x), (c[0, 2] + c[2, 0]) / (4 * x)]
-        elif k == 2:
-            y = 0.5 * np.sqrt(1.0 + 2 * c[1, 1] - tr)
-            q = [(c[0, 2] - c[2, 0]) / (4 * y), (c[0, 1] + c[1, 0]) / (4 * y), y, (c[1, 2] + c[2, 1]) / (4 * y)]
-        else:
-            z = 0.5 * np.sqrt(1.0 + 2 * c[2, 2] - tr)
-            q = [(c[1, 0] - c[0, 1]) / (4 * z), (c[0, 2] + c[2, 0]) / (4 * z), (c[1, 2] + c[2, 1]) / (4 * z), z]
-        out[i] = q
+    if m.shape == (3, 3):
+        return quat_canonical(_quat_from_mat_one(m.tolist()))
+    c = m.reshape(-1, 3, 3)
+    c00, c01, c02 = c[:, 0, 0], c[:, 0, 1], c[:, 0, 2]
+    c10, c11, c12 = c[:, 1, 0], c[:, 1, 1], c[:, 1, 2]
+    c20, c21, c22 = c[:, 2, 0], c[:, 2, 1], c[:, 2, 2]
+    tr = c00 + c11 + c22
+    k = np.argmax(np.stack([tr, c00, c11, c22], axis=-1), axis=-1)
+    # the pivot component of each branch, then the other three from sums and differences
+    big = 0.5 * np.sqrt(np.choose(k, [1.0 + tr, 1.0 + 2 * c00 - tr, 1.0 + 2 * c11 - tr,
+                                      1.0 + 2 * c22 - tr]))
+    d4 = 4 * big
+    a, b, e = c21 - c12, c02 - c20, c10 - c01          # 4w * (x, y, z)
+    f, g, h = c01 + c10, c02 + c20, c12 + c21          # 4x*y, 4x*z, 4y*z
+    w = np.choose(k, [big, a / d4, b / d4, e / d4])
+    x = np.choose(k, [a / d4, big, f / d4, g / d4])
+    y = np.choose(k, [b / d4, f / d4, big, h / d4])
+    z = np.choose(k, [e / d4, g / d4, h / d4, big])
+    out = np.stack([w, x, y, z], axis=-1)
     return quat_canonical(out.reshape(m.shape[:-2] + (4,)))
+
+
+def _quat_from_mat_one(c):
+    """Shepperd's method for one matrix (nested lists) in plain floats: the same operations as
+    the vectorised branch, without the numpy call overhead (the engine calls it per state)."""
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = c
+    tr = c00 + c11 + c22
+    cand = [tr, c00, c11, c22]
+    k = cand.index(max(cand))
+    big = 0.5 * math.sqrt([1.0 + tr, 1.0 + 2 * c00 - tr, 1.0 + 2 * c11 - tr, 1.0 + 2 * c22 - tr][k])
+    d4 = 4 * big
+    a, b, e = c21 - c12, c02 - c20, c10 - c01
+    f, g, h = c01 + c10, c02 + c20, c12 + c21
+    q = ([big, a / d4, b / d4, e / d4], [a / d4, big, f / d4, g / d4],
+         [b / d4, f / d4, big, h / d4], [e / d4, g / d4, h / d4, big])[k]
+    return np.array(q)
 
 
 def quat_rotate(q, v):

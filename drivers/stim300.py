@@ -134,6 +134,7 @@ class Stim300Parser(ByteFramer):
         self.sync_keep = 0
         self._last_counter: int | None = None
         self._unwrapped = 0
+        self._run_starts: list[int] | None = None    # feed_located: where accepted runs start
 
     # -- framing -----------------------------------------------------------------------------
     def _find_sync(self, buf: bytearray, start: int) -> int:
@@ -163,6 +164,8 @@ class Stim300Parser(ByteFramer):
         if rows >= self.bulk_min_rows:
             run = self._valid_run(buf, pos + length, rows - 1) + 1
         out.append(bytes(buf[pos:pos + run * length]))
+        if self._run_starts is not None:
+            self._run_starts.append(pos)
         return (run * length, run)
 
     def _valid_run(self, buf: bytearray, pos: int, rows: int) -> int:
@@ -194,6 +197,23 @@ class Stim300Parser(ByteFramer):
     def feed_arrays(self, data: bytes) -> dict[str, np.ndarray]:
         """Like ``feed`` but returns column arrays (the vectorised bulk path)."""
         return self._decode(self._frames(data))
+
+    def feed_located(self, data: bytes) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """``feed_arrays``, plus where each datagram ends in the stream: the offset just past
+        its last byte, counting every byte ever fed from 0, (n,) int64. Replay hands over the
+        bytes of many reads at once and finds from this the read that completed each datagram
+        (the one a live parser would have emitted it on)."""
+        origin = self.counters["bytes"] - len(self._buf)    # stream offset of the buffer start
+        self._run_starts = []
+        try:
+            chunks = self._frames(data)
+            starts = self._run_starts
+        finally:
+            self._run_starts = None
+        L = self.frame_len
+        ends = [origin + pos + L * np.arange(1, len(c) // L + 1) for pos, c in zip(starts, chunks)]
+        ends = np.concatenate(ends) if ends else np.zeros(0, np.int64)
+        return self._decode(chunks), ends.astype(np.int64)
 
     def feed(self, data: bytes) -> list[ImuSample]:
         return self._finish(self._frames(data))

@@ -395,6 +395,7 @@ class Pipeline:
         self._started_mono: float | None = None if self.replay else time.monotonic()  # replay: set at the first record
         self._phase_notified = None
         self.stop_event: asyncio.Event | None = None
+        self.collect: list | None = None     # gateway.replay_blocks gathers engine items here
 
     # ---- time
     def scale_time(self, arrival_ns: int) -> int:
@@ -436,6 +437,9 @@ class Pipeline:
             self._put(("restart", "clock jump", time.time_ns()))
 
     def _put(self, item) -> None:
+        if self.collect is not None:       # block replay: the items go to the engine in blocks
+            self.collect.append(item)
+            return
         if self.replay:
             self.worker.feed_now(item)
             return

@@ -23,43 +23,56 @@ import time
 from pathlib import Path
 
 from gateway.config import ConfigError, load_config, parse_config_text
+from gateway.replay_blocks import BlockReplay, arrays_from_records
 from gateway.zenoh_io import dumps
 
 
 class JsonlSink:
     """Stands in for ZenohIO: every publication becomes one JSONL line (and optionally a put)."""
 
+    KINDS = {"state": ("align/state", "publish_state"), "result": ("align/result", "publish_result"),
+             "health": ("health", "publish_health")}
+
     def __init__(self, prefix: str, out=None, zio=None):
         self.prefix, self.out, self.zio = prefix, out, zio
         self.counters = {"state": 0, "result": 0, "sensors": 0, "health": 0}
-        self.last: dict[str, dict] = {}
 
-    def _line(self, key: str, payload: dict, counter: str) -> None:
-        self.counters[counter] += 1
-        self.last[key] = payload
+    @property
+    def wants_payloads(self) -> bool:
+        """False when nothing reads the publications (no --output, no --zenoh): only counted."""
+        return self.out is not None or self.zio is not None
+
+    def line(self, key: str, payload: dict) -> str:
+        return '{"key":%s,"payload":%s}\n' % (json.dumps(f"{self.prefix}/{key}"), dumps(payload).decode())
+
+    def write(self, kind: str, payload: dict, device: str | None = None, schema: str | None = None,
+              text: str | None = None) -> None:
+        """Hand one publication on (already counted): the JSONL line (``text`` if it was made
+        already) and the Zenoh put."""
         if self.out is not None:
-            self.out.write('{"key":%s,"payload":%s}\n' % (json.dumps(f"{self.prefix}/{key}"),
-                                                        dumps(payload).decode()))
+            key = f"sensors/{device}" if kind == "sensors" else self.KINDS[kind][0]
+            self.out.write(text if text is not None else self.line(key, payload))
+        if self.zio:
+            if kind == "sensors":
+                self.zio.publish_sample(device, payload, schema)
+            else:
+                getattr(self.zio, self.KINDS[kind][1])(payload)
 
     def publish_state(self, payload: dict) -> None:
-        self._line("align/state", payload, "state")
-        if self.zio:
-            self.zio.publish_state(payload)
+        self.counters["state"] += 1
+        self.write("state", payload)
 
     def publish_result(self, payload: dict) -> None:
-        self._line("align/result", payload, "result")
-        if self.zio:
-            self.zio.publish_result(payload)
+        self.counters["result"] += 1
+        self.write("result", payload)
 
     def publish_health(self, payload: dict) -> None:
-        self._line("health", payload, "health")
-        if self.zio:
-            self.zio.publish_health(payload)
+        self.counters["health"] += 1
+        self.write("health", payload)
 
     def publish_sample(self, device: str, payload: dict, schema: str) -> None:
-        self._line(f"sensors/{device}", payload, "sensors")
-        if self.zio:
-            self.zio.publish_sample(device, payload, schema)
+        self.counters["sensors"] += 1
+        self.write("sensors", payload, device, schema)
 
     def set_status(self, payload: dict) -> None:
         if self.zio:
@@ -111,9 +124,11 @@ def _records(path: Path, cfg_path: str | None):
 
 
 def replay(path: str, cfg_path: str | None = None, speed: float | None = None, out=None,
-           zenoh_session: bool = False, prefix: str | None = None) -> dict:
+           zenoh_session: bool = False, prefix: str | None = None, paced_only: bool = False) -> dict:
     """Run a capture through the pipeline; returns a summary (last state, result, counters,
-    truncation and, when paced, the lateness of the replayed reads)."""
+    truncation and, when paced, the lateness of the replayed reads). At speed max the records
+    go in blocks (gateway.replay_blocks) unless ``paced_only``: then record by record, as a
+    paced replay (the reference the block replay is tested against)."""
     import dataclasses
 
     from gateway import capture
@@ -130,7 +145,11 @@ def replay(path: str, cfg_path: str | None = None, speed: float | None = None, o
     try:
         sink = JsonlSink(cfg.zenoh.prefix, out, zio)
         pipe = Pipeline(cfg, sink, engine, parsers, replay_clock=lambda: data_time["s"])
-        n, lateness = _play(pipe, records, data_time, speed, capture.pack_can)
+        if speed is None and not paced_only and BlockReplay.usable(pipe):
+            n, lateness = BlockReplay(pipe, sink).run(arrays_from_records(records, capture.pack_can),
+                                                      data_time), []
+        else:
+            n, lateness = _play(pipe, records, data_time, speed, capture.pack_can)
         for runner in pipe.devices.values():
             runner.flush()
         engine.flush()

@@ -227,3 +227,35 @@ def test_crlf_termination():
     plain = Stim300Parser(datagram=0xA5)
     assert len(plain.feed(data) + plain.flush()) == 30
     assert plain.counters["discarded_bytes"] == 60
+
+
+def _emission_points(data: bytes) -> list[int]:
+    """Where a byte-by-byte parser emits each datagram: the stream offset after the byte that
+    completed it."""
+    p, points = Stim300Parser(rate_hz=200, datagram=0x93), []
+    for i in range(len(data)):
+        points += [i + 1] * len(p.feed(data[i:i + 1]))
+    return points
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_feed_located_ends_are_where_a_live_parser_emits(seed):
+    rng = np.random.default_rng(seed)
+    enc = Stim300Encoder(rate_hz=200)
+    clean = enc.encode_batch(rng.normal(0, 1e-4, (300, 3)), rng.normal(0, 1e-3, (300, 3)))
+    # garbage, a false sync waiting over a real datagram, a flipped bit
+    data = bytearray(clean[:380] + bytes([0x93, 1, 2, 3]) + clean[380:1900] + b"\x93" * 3 + clean[1900:])
+    data[int(rng.integers(2000, len(data)))] ^= 0x10
+    data = bytes(data)
+    cuts = sorted(rng.choice(np.arange(1, len(data)), 120, replace=False).tolist())
+    p, ends, n, prev = Stim300Parser(rate_hz=200, datagram=0x93), [], 0, 0
+    for c in cuts + [len(data)]:
+        cols, e = p.feed_located(data[prev:c])
+        prev = c
+        assert len(e) == len(cols["counter"])
+        ends += e.tolist()
+    assert ends == _emission_points(data)
+    assert 290 <= len(ends) < 300                   # the flipped datagram (and neighbours) lost
+    whole = Stim300Parser(rate_hz=200, datagram=0x93)
+    cols, e = whole.feed_located(data)
+    assert e.tolist() == ends and whole.counters == p.counters

@@ -1,0 +1,455 @@
+"""Block replay: `replay --speed max` one health period of capture at a time, same results.
+
+The paced replay (gateway.replay._play) hands every record to its DeviceRunner and every sample
+to the engine as it comes, as live; at --speed max those Python calls cost ~80 us a record. Here
+the same work is done per block of records between two health publications:
+- an IMU whose parser has a located bulk decode (``feed_located``: STIM300) gets the block's
+  bytes at once; each datagram belongs to the read that completed it, as live;
+- its time stamps come from the timeline in one batch (ImuTimeline.place_batch when present);
+- other devices (the OCTANS) go through their DeviceRunner read by read, as live, their engine
+  items gathered (Pipeline.collect);
+- the states are taken where the paced replay takes them (EngineWorker.maybe_emit_state's rule,
+  on the records' data time), and the engine gets the block in one add_block call, which
+  computes the states of a filter interval together;
+- health is published after the block's last record, with every counter as the paced replay has
+  it there.
+Publications go out in the paced replay's order. A state's attitude is known only at the next
+filter step (AlignmentEngine.add_block), so lines wait in a queue until their state is complete;
+counters are counted when a publication is made, as live, so health shows the same numbers.
+
+Equivalence with the paced replay (tests/gateway/test_replay_blocks.py): the same lines in the
+same order, every payload equal except the attitude of the states (equal to ~1e-12 deg: the
+vectorised propagation rounds differently). Two block replays are byte-identical.
+"""
+from __future__ import annotations
+
+import json
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.pipeline import SCHEMA_IMU, imu_payload
+from gateway.sdnotify import sd_notify
+
+
+@dataclass
+class RawArrays:
+    """The raw records of a capture as arrays (gateway.capture.Capture.record_arrays)."""
+
+    devices: list
+    drivers: list
+    kinds: list
+    log_time_ns: np.ndarray
+    device: np.ndarray
+    data: bytes
+    end: np.ndarray
+    truncated: bool = False
+
+
+def arrays_from_records(records, pack_can) -> RawArrays:
+    """RawArrays of any record iterator (python-can logs, or a capture without record_arrays)."""
+    names: dict[str, int] = {}
+    drivers, kinds, times, devs, chunks = [], [], [], [], []
+    for rec in records:
+        i = names.setdefault(rec.device, len(names))
+        if i == len(drivers):
+            drivers.append(rec.driver)
+            kinds.append(rec.kind)
+        times.append(rec.log_time_ns)
+        devs.append(i)
+        chunks.append(rec.payload if rec.kind == "serial" else pack_can(rec.payload))
+    ends = np.cumsum([len(c) for c in chunks], dtype=np.int64) if chunks else np.zeros(0, np.int64)
+    return RawArrays(list(names), drivers, kinds, np.array(times, dtype=np.int64),
+                     np.array(devs, dtype=np.int16), b"".join(chunks), ends)
+
+
+class _Queue:
+    """Stands in for the sink while blocks run: counts each publication when it is made (health
+    reports the counts), keeps the order, and writes a state or result line once its state has
+    its attitude (add_block completes it at the next filter step)."""
+
+    def __init__(self, sink):
+        self.sink = sink
+        self.counters = sink.counters           # health reports these: the same dict
+        self.items: deque = deque()             # (kind, payload or AlignState, device, schema, text)
+        self.states_written = 0
+
+    def sample(self, device: str, payload: dict, schema: str) -> None:
+        self.items.append(("sensors", payload, device, schema, None))
+
+    def publish_health(self, payload: dict) -> None:
+        self.counters["health"] += 1
+        if not self.sink.wants_payloads:
+            return
+        # health holds live counter dicts: its line is made now, before they move on
+        text = self.sink.line("health", payload)
+        copy = json.loads(text)["payload"] if self.sink.zio else None
+        self.items.append(("health", copy, None, None, text))
+
+    def state(self, st, result: bool) -> None:
+        kind = "result" if result else "state"
+        self.counters[kind] += 1
+        self.items.append((kind, st, None, None, None))
+
+    def write_ready(self, complete: int, as_dict) -> None:
+        """Write the queued lines up to the first state not yet complete (the first
+        ``complete`` states are)."""
+        items, sink = self.items, self.sink
+        while items:
+            kind, payload, device, schema, text = items[0]
+            if kind == "state":
+                if self.states_written >= complete:
+                    break
+                self.states_written += 1
+            items.popleft()
+            if kind in ("state", "result"):
+                payload = as_dict(kind, payload)
+            if sink.wants_payloads:
+                sink.write(kind, payload, device, schema, text)
+
+
+class BlockReplay:
+    """Runs a capture's records through a replay-mode Pipeline in blocks (module docstring)."""
+
+    def __init__(self, pipe, sink):
+        self.pipe, self.sink = pipe, sink
+        self.engine, self.worker = pipe.engine, pipe.worker
+        self.queue = _Queue(sink)
+        self.health_period = 1.0 / pipe.cfg.publish.health_rate_hz
+        self._last_dict = (None, None)          # (the last state written, its payload)
+
+    @staticmethod
+    def usable(pipe) -> bool:
+        """Blocks need an engine and no restart after a result (it would act mid-block)."""
+        return pipe.engine is not None and not pipe.cfg.align.restart_after_result
+
+    # ---------------------------------------------------------------- the run
+    def run(self, arr: RawArrays, data_time: dict) -> int:
+        """Replay every record of ``arr`` whose device is configured; returns their number.
+        The caller ends the replay as the paced one does (flush, last state, health)."""
+        pipe = self.pipe
+        self.runners = [pipe.devices.get(name) for name in arr.devices]
+        used = np.array([r is not None for r in self.runners] + [False], bool)
+        keep = np.flatnonzero(used[arr.device]) if len(arr.device) else np.zeros(0, np.int64)
+        if len(keep) == 0:
+            return 0
+        starts = np.concatenate([[0], arr.end[:-1]])
+        self.log_ns, self.dev = arr.log_time_ns[keep], arr.device[keep]
+        self.t_s = self.log_ns / 1e9
+        self.start, self.end, self.data = starts[keep].tolist(), arr.end[keep].tolist(), arr.data
+        self.data_time = data_time
+        self._prepare_bulk()
+        pipe._started_mono = float(self.t_s[0])          # uptime on the data timeline
+        w = self.worker
+        self._last_state_s, self._last_state_imu = w._last_state, w._last_state_imu_ns
+        self._newest, self._restarts, self._phase = w._newest_imu_ns, w._restarts, w._phase
+        self._last_shell = None
+        saved_zio, pipe.zio = pipe.zio, self.queue
+        try:
+            a = 0
+            for b in self._health_marks():
+                self._block(a, b + 1)
+                self._health(b)
+                a = b + 1
+            if a < len(self.t_s):
+                self._block(a, len(self.t_s))
+            self.engine.resolve_states()
+            self._write_ready()
+            data_time["s"] = float(self.t_s[-1])       # the replay ends at its last record
+        finally:
+            pipe.zio, pipe.collect = saved_zio, None
+            self._hand_back()
+        return len(self.t_s)
+
+    def _health_marks(self):
+        """The records after which the paced replay publishes health (data time >= next)."""
+        t_s, next_health, i = self.t_s, float(self.t_s[0]) + self.health_period, 0
+        while True:
+            j = max(i, int(np.searchsorted(t_s, next_health, side="left")))
+            if j >= len(t_s):
+                return
+            yield j
+            next_health += self.health_period
+            i = j + 1
+
+    def _hand_back(self) -> None:
+        """The worker's and the runners' view after the blocks: the replay ends as paced."""
+        w = self.worker
+        w._last_state, w._last_state_imu_ns = self._last_state_s, self._last_state_imu
+        w._newest_imu_ns, w._restarts, w._phase = self._newest, self._restarts, self._phase
+        for runner, _i, recs, _data, _ends, _offset in self.bulk.values():
+            runner._last_arrival_ns = int(self.log_ns[recs[-1]])
+
+    # ---------------------------------------------------------------- bulk devices
+    def _prepare_bulk(self) -> None:
+        """Each bulk IMU's bytes in one buffer, and where each of its reads ends in it."""
+        self.bulk = {}
+        for i, runner in enumerate(self.runners):
+            if runner is None or runner.dev.role != "imu" or not hasattr(runner.parser, "feed_located"):
+                continue
+            recs = np.flatnonzero(self.dev == i)
+            if len(recs) == 0:
+                continue
+            start, end = self.start, self.end
+            data = b"".join([self.data[start[r]:end[r]] for r in recs.tolist()])
+            ends = np.cumsum([end[r] - start[r] for r in recs.tolist()], dtype=np.int64)
+            offset = runner.parser.counters["bytes"] - runner.parser.buffered
+            self.bulk[i] = (runner, i, recs, data, ends, offset)
+
+    def _bulk_imu(self, runner, recs, data, ends, offset, a: int, b: int):
+        """The bulk IMU's reads among records [a, b), decoded at once, each sample stamped with
+        the read that completed it: (records, t_ns, dtheta, dv) of the samples for the engine
+        and [(position, record)] of the restarts before them (as DeviceRunner per read)."""
+        lo, hi = np.searchsorted(recs, [a, b])
+        if lo == hi:
+            return None
+        byte0 = 0 if lo == 0 else int(ends[lo - 1])
+        try:
+            cols, stream_end = runner.parser.feed_located(data[byte0:int(ends[hi - 1])])
+        except Exception:    # drivers must not raise; as DeviceRunner._run_parser: count, go on
+            runner.counters["parser_errors"] += 1
+            return None
+        n = len(stream_end)
+        if n == 0:
+            return None
+        rec = recs[np.searchsorted(ends, stream_end - offset, side="left")]
+        runner.counters["samples"] += n
+        runner.last_sample_mono = float(self.t_s[rec[-1]])
+        t_ns, ok, epochs = self._stamp(runner, self.log_ns[rec], cols)
+        runner.counters["no_time"] += int(n - ok.sum())
+        self._bulk_publish(runner, cols, t_ns, ok, rec)
+        good = ok & cols["valid"] if cols.get("dv_s") is not None else np.zeros(n, bool)
+        runner.counters["invalid"] += int(ok.sum() - good.sum())
+        restarts = self._bulk_epochs(runner, epochs, good, rec)
+        sel = np.flatnonzero(good)
+        return rec[sel], t_ns[sel], cols["dtheta_s"][sel], cols["dv_s"][sel], restarts
+
+    def _stamp(self, runner, arrival, cols):
+        """Sample times from the runner's timeline: one batch call when the timeline has one
+        and its epoch does not change in the block, else sample by sample (with the epochs)."""
+        tl = runner.timeline
+        counter, t_sensor, lat = cols["counter"], cols["t_sensor"], cols["latency_s"]
+        epoch0 = tl.clock.epoch
+        if hasattr(tl, "place_batch") and hasattr(tl.clock, "snapshot"):
+            saved = tl.clock.snapshot()
+            t_ns, ok = tl.place_batch(arrival, counter, t_sensor, lat)
+            if tl.clock.epoch == epoch0:
+                return t_ns, ok, None
+            tl.clock.restore(saved)
+        out = np.zeros(len(arrival), np.int64)
+        ok = np.zeros(len(arrival), bool)
+        epochs = np.zeros(len(arrival), np.int64)
+        for j, args in enumerate(zip(arrival.tolist(), counter.tolist(), t_sensor.tolist(), lat.tolist())):
+            t = tl.place(*args)
+            epochs[j] = tl.clock.epoch
+            if t is not None:
+                out[j], ok[j] = t, True
+        return out, ok, (None if (epochs == epoch0).all() else epochs)
+
+    def _bulk_epochs(self, runner, epochs, good, rec) -> list:
+        """Pipeline._check_epoch per good sample: a clock jump re-anchored the timeline, so the
+        alignment restarts right before the first sample of the new epoch."""
+        pipe, name = self.pipe, runner.dev.name
+        if epochs is None:
+            if good.any():
+                pipe._epochs.setdefault(name, runner.timeline.clock.epoch)
+            return []
+        restarts = []
+        for pos, j in enumerate(np.flatnonzero(good).tolist()):
+            if pipe._epochs.setdefault(name, int(epochs[j])) != epochs[j]:
+                pipe._epochs[name] = int(epochs[j])
+                restarts.append((pos, int(rec[j])))
+        return restarts
+
+    def _bulk_publish(self, runner, cols, t_ns, ok, rec) -> None:
+        """Sensor publications of the bulk samples (DeviceRunner._publish, per sample)."""
+        every = runner.dev.publish_every
+        if not self.pipe.cfg.publish.sensors or every == 0:
+            return
+        n = len(t_ns)
+        first = runner._n + 1
+        runner._n += n
+        idx = np.flatnonzero(np.arange(first, first + n) % every == 0)
+        runner.counters["published"] += len(idx)
+        self.queue.counters["sensors"] += len(idx)
+        if not self.sink.wants_payloads:
+            return
+        samples = runner.parser.to_samples({k: v[idx] for k, v in cols.items() if v is not None})
+        name = runner.dev.name
+        for s, j in zip(samples, idx.tolist()):
+            t = int(t_ns[j]) if ok[j] else None
+            if t is not None and s.t_host_ns is None:
+                s.t_host_ns = t
+            self.pending_pub.append((int(rec[j]), (name, imu_payload(name, s, t), SCHEMA_IMU)))
+
+    # ---------------------------------------------------------------- one block
+    def _block(self, a: int, b: int) -> None:
+        """Records [a, b): the devices, then the engine with the states the paced replay takes,
+        then the publications in order."""
+        self.pending_pub = []             # (record, sensor publication)
+        imu = [self._bulk_imu(*v[:1], *v[2:], a, b) for v in self.bulk.values()]
+        imu = [x for x in imu if x is not None]
+        others = self._other_devices(a, b)
+        imu_rec, imu_t, imu_th, imu_dv, events = self._engine_input(imu, others)
+        ev = self._with_states(a, b, imu_rec, imu_t, events)
+        w = self.worker
+        w.counters["imu_fed"] += len(imu_t)
+        w.counters["ref_fed"] += sum(1 for _k, _r, item in ev if item[0] == "ref")
+        w.counters["restarts_requested"] += sum(1 for _k, _r, item in ev if item[0] == "restart")
+        pairs = self.engine.add_block(imu_t, imu_th, imu_dv, [(k, item) for k, _r, item in ev])
+        self._publish(ev, pairs)
+
+    def _other_devices(self, a: int, b: int) -> list:
+        """Records of devices without a bulk decode, read by read through their runner, as
+        live; returns their engine items as (record, item)."""
+        pipe = self.pipe
+        dev = self.dev[a:b]
+        recs = np.arange(a, b) if not self.bulk else np.flatnonzero(~np.isin(dev, list(self.bulk))) + a
+        proxy = _RecordingProxy(self.queue, self.pending_pub, self.sink.wants_payloads)
+        items: list = []
+        pipe.zio = proxy
+        try:
+            for r in recs.tolist():
+                self.data_time["s"] = float(self.t_s[r])
+                pipe.collect = collected = []
+                proxy.record = r
+                self.runners[self.dev[r]].on_data(self.data[self.start[r]:self.end[r]], int(self.log_ns[r]))
+                items.extend((r, item) for item in collected)
+        finally:
+            pipe.collect = None
+            pipe.zio = self.queue
+        return items
+
+    def _engine_input(self, bulk: list, others: list):
+        """IMU samples as arrays in record order, with their records, and the other engine items
+        as (position among those samples, record, item)."""
+        recs, ts, ths, dvs, events = [], [], [], [], []
+        for rec, t, th, dv, restarts in bulk:
+            recs.append(rec); ts.append(t); ths.append(th); dvs.append(dv)
+            events += [(pos, r, ("restart",)) for pos, r in restarts]
+        bulk_rec = np.concatenate(recs) if recs else np.zeros(0, np.int64)
+        walked = 0                         # IMU samples of the per-read devices, so far
+        for r, item in others:
+            k = int(np.searchsorted(bulk_rec, r, side="right")) + walked if len(bulk_rec) else walked
+            if item[0] == "imu":
+                recs.append(np.array([r])); ts.append(np.array([item[1]], np.int64))
+                ths.append(np.array([item[2]], float)); dvs.append(np.array([item[3]], float))
+                walked += 1
+            elif item[0] == "ref":
+                events.append((k, r, ("ref", *item[1:6])))
+            else:
+                events.append((k, r, ("restart",)))
+        if not recs:
+            e = np.zeros(0, np.int64)
+            return e, e, np.zeros((0, 3)), np.zeros((0, 3)), events
+        rec = np.concatenate(recs)
+        order = np.argsort(rec, kind="stable")      # one IMU device: already in order
+        return (rec[order], np.concatenate(ts)[order], np.concatenate(ths)[order],
+                np.concatenate(dvs)[order], events)
+
+    def _with_states(self, a, b, imu_rec, imu_t, events):
+        """The events with the states the paced replay takes (EngineWorker.maybe_emit_state
+        after each record, on data time), in its order: a record's items, then its state.
+        A restart is always followed by the IMU sample that caused it, so after a record the
+        newest IMU time is that of its last sample."""
+        period = self.worker.period
+        newest, last_imu, last_s = self._newest, self._last_state_imu, self._last_state_s
+        last_of = (np.searchsorted(imu_rec, np.arange(a, b), side="right")).tolist()
+        imu_t = imu_t.tolist()
+        t_s = self.t_s[a:b].tolist()
+        marks = []
+        for i, clock in enumerate(t_s):
+            k = last_of[i]
+            if k:
+                newest = imu_t[k - 1]
+            if newest is not None and newest != last_imu and (
+                    last_imu is None or newest - last_imu >= period * 0.999e9 or newest < last_imu):
+                marks.append((k, a + i, ("state",)))
+                last_s, last_imu = clock, newest
+            elif clock - last_s >= 2.0 * period:
+                marks.append((k, a + i, ("state",)))
+                last_s, last_imu = clock, newest
+        self._newest, self._last_state_imu, self._last_state_s = newest, last_imu, last_s
+        # stable: events of one record keep their order; a state comes after its record's items
+        return sorted(events + marks, key=lambda e: (e[1], e[2][0] == "state"))
+
+    def _publish(self, ev, pairs) -> None:
+        """The block's sensor publications and states in record order (a record's samples
+        before its state), with the worker's result detection."""
+        pub = self.pending_pub
+        pub.sort(key=lambda p: p[0])                 # stable: per device in order already
+        states = iter(pairs)
+        pi = 0
+        for _k, r, item in ev:
+            if item[0] != "state":
+                continue
+            while pi < len(pub) and pub[pi][0] <= r:
+                self.queue.sample(*pub[pi][1])
+                pi += 1
+            self._emit(*next(states))
+        for _r, p in pub[pi:]:
+            self.queue.sample(*p)
+        self._write_ready()
+
+    def _emit(self, st, restarts) -> None:
+        """EngineWorker._emit_state and Pipeline._publish_state for one state."""
+        w, pipe = self.worker, self.pipe
+        w.counters["states"] += 1
+        pipe.counters["states_published"] += 1
+        self.queue.state(st, result=False)
+        self._last_shell = st
+        if st.phase != pipe._phase_notified:
+            pipe._phase_notified = st.phase
+            sd_notify(f"STATUS=alignment {st.phase}")
+        if restarts != self._restarts:
+            self._restarts, self._phase = restarts, None   # a new alignment began
+        if st.phase in ("aligned", "failed") and self._phase != st.phase:
+            w.counters["results"] += 1
+            pipe.counters["results_published"] += 1
+            self.queue.state(st, result=True)
+        self._phase = st.phase
+
+    def _write_ready(self) -> None:
+        self.queue.write_ready(self.queue.counters["state"] - self.engine.unresolved_states,
+                               self._as_dict)
+
+    def _as_dict(self, kind: str, st) -> dict:
+        """A state's payload, made once (a result repeats the state just before it)."""
+        if self._last_dict[0] is st:
+            d = self._last_dict[1]
+        else:
+            d = st.to_dict()
+            self._last_dict = (st, d)
+        if kind == "state":
+            self.pipe.last_state = d
+        else:
+            self.pipe._results.append(d)
+            del self.pipe._results[:-8]
+        return d
+
+    # ---------------------------------------------------------------- health
+    def _health(self, r: int) -> None:
+        """Health after record r, as the paced replay publishes it: its last state is the last
+        one taken, whose phase and IMU time are known before its attitude."""
+        pipe = self.pipe
+        self.data_time["s"] = float(self.t_s[r])
+        shown = pipe.last_state
+        if self._last_shell is not None:
+            pipe.last_state = {"phase": self._last_shell.phase, "imu_time_ns": self._last_shell.imu_time_ns}
+        pipe.last_health = pipe.health()
+        pipe.last_state = shown
+        self.queue.publish_health(pipe.last_health)
+
+
+class _RecordingProxy:
+    """The sink as the per-read runners see it in a block: their sample publications are
+    counted now and kept with their record, to go out in record order."""
+
+    def __init__(self, queue: _Queue, pending: list, keep: bool):
+        self.counters, self.pending, self.keep, self.record = queue.counters, pending, keep, 0
+
+    def publish_sample(self, device: str, payload: dict, schema: str) -> None:
+        self.counters["sensors"] += 1
+        if self.keep:
+            self.pending.append((self.record, (device, payload, schema)))
