@@ -9,13 +9,17 @@ driver-specific keys are listed in ``DRIVERS[name].keys``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-from .imu_can import ImuCanParser
-from .kvh1750 import Kvh1750Parser
-from .octans_nmea import OctansNmeaParser
-from .octans_stdbin import OctansStdbinParser
-from .stim300 import Stim300Parser
+if TYPE_CHECKING:
+    from .imu_can import ImuCanParser
+    from .kvh1750 import Kvh1750Parser
+    from .octans_nmea import OctansNmeaParser
+    from .octans_stdbin import OctansStdbinParser
+    from .stim300 import Stim300Parser
+
+# Each factory imports its driver when a parser is made: imu-can brings cantools and python-can,
+# ~60 ms of start-up that a gateway or replay without a CAN device should not pay.
 
 COMMON_DEVICE_KEYS = frozenset({"role", "driver", "transport", "port", "baudrate", "rate_hz",
                                 "latency_s", "mounting_deg", "name", "channel", "interface",
@@ -39,6 +43,7 @@ def _int(value) -> int:
 
 
 def _stim300(cfg: dict) -> Stim300Parser:
+    from .stim300 import Stim300Parser
     return Stim300Parser(rate_hz=float(cfg.get("rate_hz", 2000.0)),
                          output=cfg.get("output", "increment"),
                          accel_range_g=_int(cfg.get("accel_range_g", 10)),
@@ -47,12 +52,14 @@ def _stim300(cfg: dict) -> Stim300Parser:
 
 
 def _kvh1750(cfg: dict) -> Kvh1750Parser:
+    from .kvh1750 import Kvh1750Parser
     return Kvh1750Parser(rate_hz=float(cfg.get("rate_hz", 1000.0)),
                          output=cfg.get("output", "increment"),
                          temperature_unit=cfg.get("temperature_unit", "C"))
 
 
 def _imu_can(cfg: dict) -> ImuCanParser:
+    from .imu_can import ImuCanParser
     return ImuCanParser(rate_hz=float(cfg.get("rate_hz", 200.0)), dbc=cfg.get("dbc") or None,
                         variant=cfg.get("variant", "classic"),
                         signal_map=cfg.get("signal_map"),
@@ -60,12 +67,14 @@ def _imu_can(cfg: dict) -> ImuCanParser:
 
 
 def _octans_nmea(cfg: dict) -> OctansNmeaParser:
+    from .octans_nmea import OctansNmeaParser
     return OctansNmeaParser(product=cfg.get("product", "octans"),
                             cycle_leader=cfg.get("cycle_leader") or None,
                             max_line=_int(cfg.get("max_line", 200)))
 
 
 def _octans_stdbin(cfg: dict) -> OctansStdbinParser:
+    from .octans_stdbin import OctansStdbinParser
     return OctansStdbinParser(product=cfg.get("product", "phins"))
 
 
