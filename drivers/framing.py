@@ -38,13 +38,34 @@ def crc32_mpeg2(data: bytes | bytearray | memoryview, crc: int = 0xFFFFFFFF) -> 
 
 
 def crc32_mpeg2_rows(rows: np.ndarray) -> np.ndarray:
-    """CRC-32/MPEG-2 of every row of a (N, L) uint8 array, vectorised over rows."""
-    crc = np.full(rows.shape[0], 0xFFFFFFFF, dtype=np.uint32)
-    table = CRC32_MPEG2_TABLE_NP
-    for col in range(rows.shape[1]):
-        index = (crc >> np.uint32(24)) ^ rows[:, col]
-        crc = (crc << np.uint32(8)) ^ table[index]
-    return crc
+    """CRC-32/MPEG-2 of every row of a (N, L) uint8 array, vectorised over rows.
+
+    The CRC is affine in the message bits: for a fixed length L it is the CRC of L zero bytes
+    XOR, for each position j, a table entry T_j[byte]. One gather and one XOR reduction then
+    check every row at once (instead of L table steps)."""
+    rows = np.asarray(rows, dtype=np.uint8)
+    if rows.shape[0] == 0:
+        return np.zeros(0, np.uint32)
+    zero_crc, tables = _position_tables(rows.shape[1])
+    terms = tables[np.arange(rows.shape[1]), rows]            # (N, L)
+    return np.bitwise_xor.reduce(terms, axis=1) ^ np.uint32(zero_crc)
+
+
+_POSITION_TABLES: dict[int, tuple[int, np.ndarray]] = {}
+
+
+def _position_tables(length: int) -> tuple[int, np.ndarray]:
+    """(CRC of `length` zero bytes, T (length, 256)): T[j, b] is the CRC, from a zero
+    register, of the message with b at position j and zeros elsewhere."""
+    if length not in _POSITION_TABLES:
+        table = CRC32_MPEG2_TABLE_NP
+        tables = np.empty((length, 256), np.uint32)
+        crc = table.copy()                                    # byte b last: table[b]
+        for j in range(length - 1, -1, -1):
+            tables[j] = crc
+            crc = (crc << np.uint32(8)) ^ table[crc >> np.uint32(24)]   # one more zero byte after
+        _POSITION_TABLES[length] = (crc32_mpeg2(bytes(length)), tables)
+    return _POSITION_TABLES[length]
 
 
 def nmea_checksum(body: bytes | bytearray) -> int:
