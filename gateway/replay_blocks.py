@@ -75,8 +75,8 @@ class _Queue:
         self.items: deque = deque()             # (kind, payload or AlignState, device, schema, text)
         self.states_written = 0
 
-    def sample(self, device: str, payload: dict, schema: str) -> None:
-        self.items.append(("sensors", payload, device, schema, None))
+    def sample(self, device: str, payload: dict | None, schema: str, text: str | None = None) -> None:
+        self.items.append(("sensors", payload, device, schema, text))
 
     def publish_health(self, payload: dict) -> None:
         self.counters["health"] += 1
@@ -275,13 +275,21 @@ class BlockReplay:
         self.queue.counters["sensors"] += len(idx)
         if not self.sink.wants_payloads:
             return
-        samples = runner.parser.to_samples({k: v[idx] for k, v in cols.items() if v is not None})
         name = runner.dev.name
-        for s, j in zip(samples, idx.tolist()):
+        texts = _imu_lines(self.sink, name, runner.parser, cols, t_ns, ok, idx) \
+            if self.sink.zio is None else [None] * len(idx)
+        slow = [j for j, text in zip(idx.tolist(), texts) if text is None]
+        samples = iter(runner.parser.to_samples({k: v[slow] for k, v in cols.items() if v is not None})
+                       if slow else ())
+        for j, text in zip(idx.tolist(), texts):
+            if text is not None:
+                self.pending_pub.append((int(rec[j]), (name, None, SCHEMA_IMU, text)))
+                continue
+            s = next(samples)
             t = int(t_ns[j]) if ok[j] else None
             if t is not None and s.t_host_ns is None:
                 s.t_host_ns = t
-            self.pending_pub.append((int(rec[j]), (name, imu_payload(name, s, t), SCHEMA_IMU)))
+            self.pending_pub.append((int(rec[j]), (name, imu_payload(name, s, t), SCHEMA_IMU, None)))
 
     # ---------------------------------------------------------------- one block
     def _block(self, a: int, b: int) -> None:
@@ -452,4 +460,37 @@ class _RecordingProxy:
     def publish_sample(self, device: str, payload: dict, schema: str) -> None:
         self.counters["sensors"] += 1
         if self.keep:
-            self.pending.append((self.record, (device, payload, schema)))
+            self.pending.append((self.record, (device, payload, schema, None)))
+
+
+def _imu_lines(sink, name: str, parser, cols: dict, t_ns, ok, idx) -> list:
+    """The JSONL lines of the bulk samples idx as sink.line(imu_payload(...)) writes them,
+    made straight from the columns; None for a sample that needs the general path (status
+    flags, a temperature, a non-finite value). 120 000 of these are most of a replay's
+    --output: this is ~10x cheaper than building the samples and their payloads."""
+    n = len(idx)
+    if n == 0 or any(k.startswith("temp_") for k in cols) or cols.get("dv_s") is None:
+        return [None] * n
+    status = [v[idx] for k, v in cols.items() if k.startswith("status_")]
+    plain = ~cols["out_of_range"][idx]
+    for col in status:
+        plain &= col == 0
+    th, dv = cols["dtheta_s"][idx], cols["dv_s"][idx]
+    plain &= np.isfinite(th).all(axis=1) & np.isfinite(dv).all(axis=1)
+    plain &= np.isfinite(cols["t_sensor"][idx]) & np.isfinite(cols["latency_s"][idx])
+    head = '{"key":%s,"payload":{"device":%s,' % (json.dumps(f"{sink.prefix}/sensors/{name}"), json.dumps(name))
+    row = (head + '"t_ns":%s,"t_host_ns":%s,"t_sensor":%r,"counter":%d,"dt":%r,"dtheta_s":[%r,%r,%r],'
+           '"dv_s":[%r,%r,%r],"latency_s":%r,"valid":%s,"converted_from_rate":' +
+           ("true" if parser.output == "rate" else "false") + ',"flags":[],"temperature_c":null}}\n')
+    dt = parser.dt
+    out = []
+    for j, t, good, ts, c, (a, b, e), (f, g, h), lat, valid in zip(
+            idx.tolist(), t_ns[idx].tolist(), plain.tolist(), cols["t_sensor"][idx].tolist(),
+            cols["counter"][idx].tolist(), th.tolist(), dv.tolist(), cols["latency_s"][idx].tolist(),
+            cols["valid"][idx].tolist()):
+        if not good:
+            out.append(None)
+            continue
+        t_text = str(t) if ok[j] else "null"
+        out.append(row % (t_text, t_text, ts, c, dt, a, b, e, f, g, h, lat, "true" if valid else "false"))
+    return out

@@ -155,3 +155,38 @@ coarse_s = 15
     lines = _assert_equivalent(ref, ours)
     assert ours[0]["engine"]["imu_samples"] == len(imu.t)
     assert [x["payload"]["phase"] for x in lines if x["key"].endswith("/align/state")][-1] == "fine"
+
+
+def test_imu_status_bits_and_odd_reads_give_the_same_lines(tmp_path):
+    """Flagged datagrams (status bits: invalid samples, named flags) take the general sensor
+    line path; reads of 2.5 datagrams split datagrams across reads."""
+    from drivers.stim300 import Stim300Encoder
+    sim = Simulator(Scenario(), 6)
+    imu = sim.imu(0.0, 20.0)
+    enc = Stim300Encoder(rate_hz=200.0, output="increment", accel_range_g=10, datagram=0x93)
+    stream = b"".join(enc.encode_batch(imu.dtheta_s[k:k + 1], imu.dv_s[k:k + 1], counter0=k % 256,
+                                       status=0x21 if k % 97 == 0 else 0) for k in range(len(imu.t)))
+    cfg_text = """[site]
+latitude_deg = 85.0
+longitude_deg = 10.0
+
+[devices.imu]
+role = "imu"
+driver = "stim300"
+transport = "serial"
+port = "/dev/ttyUSB0"
+baudrate = 921600
+rate_hz = 200
+datagram = 0x93
+
+[align]
+coarse_s = 12
+"""
+    path = tmp_path / "flags.mcap"
+    t0, read = 1_800_000_000_000_000_000, 95                  # 2.5 datagrams a read
+    with capture.CaptureWriter(path, config_toml=cfg_text) as w:
+        for i in range(0, len(stream), read):
+            w.add_serial("imu", "stim300", stream[i:i + read], t0 + int((i + read) / 38 * 5e6))
+    lines = _assert_equivalent(*_both(path))
+    flagged = [x["payload"] for x in lines if x["key"].endswith("/sensors/imu") and x["payload"]["flags"]]
+    assert len(flagged) == len(range(0, len(imu.t), 97)) and not any(p["valid"] for p in flagged)
