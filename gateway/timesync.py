@@ -12,16 +12,29 @@ each short segment of device time over a sliding window and fits a line through 
   for longer than a burst after a stall could explain, re-anchors the model (``epoch`` + 1).
 - Output times never run past the arrival time and increase strictly within an epoch.
 
+Batch API (``ClockModel.update_batch``, ``ImuTimeline.place_batch``): the same results, bit
+for bit, and the same final state as the per-sample calls in order, at about 0.2 us per sample
+instead of about 1.7 (a fast replay places a whole capture at once). Runs of ordinary samples
+are done with numpy; anything unusual goes through ``update`` (docs/timesync.md "Batch API").
+
 Run ``python3 -m gateway.timesync`` to measure the error against truth (synthetic jitter and a
 real pseudo-terminal).
 """
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections import deque
 from dataclasses import dataclass
+from itertools import islice
+
+import numpy as np
 
 NS = 1_000_000_000
+_EXACT_NS = 2 ** 53      # |host_ns - h0| below this: int64 -> float64 is exact, / NS as Python's
+_RUN_MIN = 256           # update_batch: samples per vectorised run (adapts between these)
+_RUN_MAX = 8192
+_NEAR = 0.5              # a run ends before a residual over _NEAR * jump_s against its start model
 
 
 @dataclass
@@ -189,6 +202,215 @@ class ClockModel:
         self._last_out_ns = t_ns
         return t_ns
 
+    # ------------------------------------------------------------ batch
+    def update_batch(self, host_ns, device_s) -> tuple[np.ndarray, np.ndarray]:
+        """``update`` for many samples in order: (t_ns int64, ok bool). ok is False where
+        ``update`` returns None (a duplicate); t_ns is 0 there. Bit-identical to calling
+        ``update`` per sample, and leaves the model in the same state (counters, stats(),
+        epoch, and what later calls return). Runs of ordinary samples (anchored, a step of
+        one nominal period, within jump_s of the line) are vectorised; any other sample goes
+        through ``update`` itself."""
+        host = np.asarray(host_ns)
+        if host.dtype.kind not in "iu":
+            raise TypeError(f"host_ns must be integer nanoseconds, not {host.dtype}")
+        host = host.astype(np.int64, copy=False)
+        dev = np.asarray(device_s, dtype=np.float64)
+        if host.ndim != 1 or dev.shape != host.shape:
+            raise ValueError(f"host_ns and device_s must be 1-D of one length: {host.shape} {dev.shape}")
+        n = host.size
+        out = np.zeros(n, np.int64)
+        ok = np.ones(n, np.bool_)
+        vector = self.wrap_s is None or bool(self.nominal_dt_s)
+        cap = _RUN_MIN
+        i = 0
+        while i < n:
+            if vector and self._anchored and self._plain(int(host[i]), float(dev[i])):
+                end = min(n, i + cap)
+                done = self._run(host, dev, i, end, out)
+                if done:
+                    cap = min(_RUN_MAX, max(_RUN_MIN, 4 * done))
+                    i += done
+                    continue
+            t = self.update(int(host[i]), float(dev[i]))
+            if t is None:
+                ok[i] = False
+            else:
+                out[i] = t
+            i += 1
+        return out, ok
+
+    def _plain(self, host_ns: int, device_s: float) -> bool:
+        """Whether ``update`` would take the ordinary path for this sample (scalar check, so
+        an unusual sample does not cost a vectorised attempt)."""
+        du = device_s - self._raw_last
+        dt = self.nominal_dt_s
+        if self.wrap_s is not None:
+            du %= self.wrap_s
+            if not abs(du - dt) < 0.5 * dt:
+                return False
+        elif not du > 0.0:
+            return False
+        if dt and du > 1.5 * dt:
+            return False
+        u = self._u + du
+        return abs((host_ns - self._h0) / NS - self._predict_s(u)) <= self.jump_s
+
+    def _run(self, host: np.ndarray, dev: np.ndarray, i: int, end: int, out: np.ndarray) -> int:
+        """Vectorised ``update`` of samples i..end-1 for as long as they are ordinary; writes
+        their times to out, commits the state, returns how many were done (0: none).
+
+        Every float expression is the scalar one in the same operation order, elementwise
+        (IEEE results identical); sequential quantities use sequential numpy forms (cumsum,
+        minimum/maximum.accumulate) or a Python loop (the jitter mean). The fit at each new
+        segment is the only sequential model step: phase A walks the segments (segment minima
+        do not depend on the model as long as every point is added), phase B checks the
+        residuals; if one is not ordinary, the state is rolled back and the run redone up to
+        that sample."""
+        m = end - i
+        h = host[i:end]
+        x = dev[i:end]
+        dt = self.nominal_dt_s
+        prev = np.empty(m)
+        prev[0] = self._raw_last
+        prev[1:] = x[:-1]
+        du = x - prev                                   # _step (every sample is accepted)
+        if self.wrap_s is not None:
+            du = np.remainder(du, self.wrap_s)          # Python's float % (sign of the divisor)
+            good = np.abs(du - dt) < 0.5 * dt           # else: wrap inference
+        else:
+            good = du > 0.0                             # else: duplicate or backwards
+        if dt:
+            good &= du <= 1.5 * dt                      # else: a gap is counted
+        hrel = h - self._h0
+        good &= (hrel < _EXACT_NS) & (hrel > -_EXACT_NS) & (h >= 0)
+        if not good.all():
+            m = int(good.argmin())
+            if m == 0:
+                return 0
+            h, x, du, hrel = h[:m], x[:m], du[:m], hrel[:m]
+        u = np.cumsum(np.concatenate(([self._u], du)))[1:]     # u = self._u + du, in turn
+        hd = hrel / NS                                          # (host_ns - h0) / NS
+        d = hd - u
+        # the model moves little within a run: a residual far off against the model at the
+        # start marks where a run should end, before the work (the exact check is phase B)
+        near = np.abs(hd - (u + self._offset + self._skew * u)) <= _NEAR * self.jump_s
+        if not near.all():
+            cut = int(near.argmin())
+            if cut:
+                m = cut
+                h, x, u, hd, d = h[:m], x[:m], u[:m], hd[:m], d[:m]
+        sidx = np.floor(u / self.segment_s)                     # _add_point's segment index
+
+        # blocks of one segment each; block 0 continues the current segment unless it is new
+        segs = self._segments
+        new_first = not segs or sidx[0] != segs[-1].index
+        starts = [0] + (np.flatnonzero(sidx[1:] != sidx[:-1]) + 1).tolist()
+        lengths = np.diff(np.array(starts + [m]))
+        mins = np.minimum.reduceat(d, starts)
+        at_min = np.flatnonzero(d == np.repeat(mins, lengths))
+        first_min = at_min[np.searchsorted(at_min, starts)]    # first lowest point of a block
+        idx_l = sidx[starts].astype(np.int64).tolist()
+        u_s, d_s = u[starts].tolist(), d[starts].tolist()
+        u_m, d_m = u[first_min].tolist(), d[first_min].tolist()
+        mins_l, len_l = mins.tolist(), lengths.tolist()
+
+        # ---- phase A: segments and fits, exactly as _add_point / _fit would do them
+        seg_list = list(segs)
+        last = segs[-1] if segs else None
+        last_state = (last.u, last.d, last.n) if last is not None else None
+        skew0, fitted0, off0 = self._skew, self._fitted, self._offset
+        nb = len(starts)
+        skews = [0.0] * nb
+        seeds = [0.0] * nb
+        keep = max(4, int(self.window_s / self.segment_s) + 1)
+        mp = self._min_points
+        hull = None
+        for b in range(nb):
+            if b == 0 and not new_first:
+                last.n += len_l[0]
+                if mins_l[0] < last.d:
+                    last.u, last.d = u_m[0], d_m[0]
+                skews[0], seeds[0] = self._skew, self._offset
+                continue
+            seg = _Segment(idx_l[b], u_s[b], d_s[b])
+            segs.append(seg)
+            removed = []
+            while len(segs) > keep:
+                removed.append(segs.popleft())
+            if hull is None:
+                hull = _SlidingHull([s for s in list(segs)[:-1] if s.n >= mp])
+            else:
+                for r in removed:
+                    if r.n >= mp:
+                        hull.drop_first(r)
+                completed = segs[-2]
+                if completed.n >= mp:
+                    hull.push(completed)
+            if len(hull.win) >= 3:
+                edge = hull.edge()
+                if edge is not None:
+                    self._skew = edge
+                    self._fitted = True
+            sk = self._skew
+            self._offset = min([s.d - sk * s.u for s in segs])   # as _fit
+            skews[b], seeds[b] = self._skew, self._offset
+            seg.n = len_l[b]
+            if mins_l[b] < seg.d:
+                seg.u, seg.d = u_m[b], d_m[b]
+
+        # ---- phase B: offsets and residuals
+        skew_a = np.repeat(np.array(skews), lengths)
+        cand = d - skew_a * u                                   # d - skew * u
+        key = np.empty(m, np.complex128)                        # running min per block:
+        key.real = -np.repeat(np.arange(nb, dtype=np.float64), lengths)   # later block wins
+        key.imag = cand
+        off_a = np.minimum(np.minimum.accumulate(key).imag, np.repeat(np.array(seeds), lengths))
+        off_b = np.concatenate(([off0], off_a[:-1]))            # offset before the point
+        skew_b = np.concatenate(([skew0], skew_a[:-1]))
+        res = hd - (u + off_b + skew_b * u)                     # residual as in update
+        # np.minimum and min() differ only on a tie of 0.0 and -0.0, and no -0.0 occurs:
+        # hd is never -0.0 ((h - h0) / NS), so d = hd - u is not, nor cand = d - skew * u
+        # (x - y is -0.0 only for x = -0.0), nor the fit's s.d - skew * s.u
+        bad = ~(np.abs(res) <= self.jump_s)
+        if bad.any():
+            segs.clear()
+            segs.extend(seg_list)
+            if last is not None:
+                last.u, last.d, last.n = last_state
+            self._skew, self._fitted, self._offset = skew0, fitted0, off0
+            f = int(bad.argmax())
+            return self._run(host, dev, i, i + f, out) if f else 0
+
+        # ---- commit: emitted times (clamped as _emit), jitter mean, state
+        t = np.rint((u + off_a + skew_a * u) * NS).astype(np.int64) + self._h0
+        t = np.minimum(t, h)
+        ramp = np.arange(m, dtype=np.int64)
+        # t'[k] = max(t[k], t'[k-1] + 1)  <=>  t'[k] - k = running max of t[k] - k
+        floor_ = np.maximum.accumulate(t - ramp)
+        if self._last_out_ns is not None:
+            floor_ = np.maximum(floor_, self._last_out_ns + 1)
+        t_out = floor_ + ramp
+        out[i:i + m] = t_out
+        self.counters["samples"] += m
+        self.counters["clamped"] += int(np.count_nonzero(t_out != t))
+        self._last_out_ns = int(t_out[-1])
+        jit = self._jitter_s
+        scaled = (0.01 * res).tolist()                          # 0.01 * residual
+        if jit is None:
+            jit = float(res[0])
+            scaled = scaled[1:]
+        for c in scaled:
+            jit = 0.99 * jit + c
+        self._jitter_s = jit
+        self._u = float(u[-1])
+        self._raw_last = float(x[-1])
+        self._h_last = int(h[-1])
+        self._last_residual_s = float(res[-1])
+        self._offset = float(off_a[-1])
+        self._pending_low = 0
+        self._pending_since_ns = None
+        return m
+
     def stats(self) -> dict:
         """Counters and model state for health (null where not known yet)."""
         ms = lambda v: None if v is None else round(v * 1e3, 4)  # noqa: E731
@@ -221,6 +443,110 @@ def _cross(o, a, b) -> float:
     return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
 
+class _SlidingHull:
+    """``_hull_edge`` over a window of segment minima that slides (oldest dropped, newest
+    added), kept up to date instead of rebuilt, for update_batch: the identical result, with
+    the same cross products decided in the same cases (docs/timesync.md "Batch API").
+
+    The window is in increasing u (the segments of one epoch have increasing device time), so
+    ``sorted`` is the identity and the chain is Andrew's monotone chain over the window.
+    Dropping the first point p0: let h1 be the chain's second vertex (never popped) and S the
+    chain of the points after p0 up to h1 (a short run from scratch, ending at h1). From h1 on,
+    the chain without p0 is S plus the old chain above h1, step for step, provided that every
+    time the old run tested (p0, h1, p) (and kept h1) the new one keeps h1 too: the run logs,
+    for each chain vertex, the points tested against it and its predecessor, and those tests
+    are repeated against (S[-2], h1). If one would pop h1, the chain is rebuilt from scratch."""
+
+    __slots__ = ("base", "hd", "hs", "hu", "logs", "pts", "win", "win_u")
+
+    def __init__(self, segs: list) -> None:
+        self.win = deque(segs)
+        self.pts = deque((s.u, s.d) for s in segs)
+        self.win_u = deque(s.u for s in segs)
+        self.base = 0                       # serial number of win[0]
+        self._rebuild()
+
+    @staticmethod
+    def _chain(points, serial: int) -> tuple[list, list, list, list]:
+        """The monotone chain of (u, d) points, with each vertex's serial number and log."""
+        hu: list[float] = []
+        hd: list[float] = []
+        hs: list[int] = []
+        logs: list[list] = []
+        for p in points:
+            x, y = p
+            while len(hu) >= 2:
+                ox, oy = hu[-2], hd[-2]
+                if (hu[-1] - ox) * (y - oy) - (hd[-1] - oy) * (x - ox) <= 0.0:   # _cross <= 0
+                    del hu[-1], hd[-1], hs[-1], logs[-1]
+                else:
+                    logs[-1].append(p)
+                    break
+            hu.append(x)
+            hd.append(y)
+            hs.append(serial)
+            logs.append([])
+            serial += 1
+        return hu, hd, hs, logs
+
+    def _rebuild(self) -> None:
+        self.hu, self.hd, self.hs, self.logs = self._chain(self.pts, self.base)
+
+    def push(self, seg: _Segment) -> None:
+        p = (seg.u, seg.d)
+        self.win.append(seg)
+        self.pts.append(p)
+        self.win_u.append(seg.u)
+        x, y = p
+        hu, hd, hs, logs = self.hu, self.hd, self.hs, self.logs
+        while len(hu) >= 2:
+            ox, oy = hu[-2], hd[-2]
+            if (hu[-1] - ox) * (y - oy) - (hd[-1] - oy) * (x - ox) <= 0.0:       # _cross <= 0
+                del hu[-1], hd[-1], hs[-1], logs[-1]
+            else:
+                logs[-1].append(p)
+                break
+        hu.append(x)
+        hd.append(y)
+        hs.append(self.base + len(self.win) - 1)
+        logs.append([])
+
+    def drop_first(self, seg: _Segment) -> None:
+        if self.win[0] is not seg:
+            raise AssertionError("sliding hull out of step with the segments")
+        self.win.popleft()
+        self.pts.popleft()
+        self.win_u.popleft()
+        self.base += 1
+        hu, hd, hs, logs = self.hu, self.hd, self.hs, self.logs
+        if len(hu) < 2:
+            self._rebuild()
+            return
+        j1 = hs[1] - self.base                              # h1's place in the new window
+        su, sd, ss, slogs = self._chain(islice(self.pts, j1 + 1), self.base)
+        if len(su) >= 2:
+            ox, oy, ax, ay = su[-2], sd[-2], su[-1], sd[-1]
+            for x, y in logs[1]:
+                if (ax - ox) * (y - oy) - (ay - oy) * (x - ox) <= 0.0:
+                    self._rebuild()
+                    return
+            slogs[-1] = logs[1]
+        else:
+            slogs[-1] = []
+        self.hu = su + hu[2:]
+        self.hd = sd + hd[2:]
+        self.hs = ss + hs[2:]
+        self.logs = slogs + logs[2:]
+
+    def edge(self) -> float | None:
+        hu, hd = self.hu, self.hd
+        if len(hu) < 2:
+            return None
+        mean_u = sum(self.win_u) / len(self.win_u)
+        j = min(bisect_left(hu, mean_u, 1), len(hu) - 1)
+        return (hd[j] - hd[j - 1]) / (hu[j] - hu[j - 1]) if hu[j] > hu[j - 1] else None
+
+
 class ImuTimeline:
     """IMU samples: device counter (or device clock) -> engine time ns, latency removed."""
 
@@ -245,6 +571,56 @@ class ImuTimeline:
             return arrival_ns - lat
         t = self.clock.update(arrival_ns, device_s)
         return None if t is None else t - lat
+
+
+    def place_batch(self, arrival_ns, counter=None, t_sensor=None,
+                    device_latency_s=None) -> tuple[np.ndarray, np.ndarray]:
+        """``place`` for many samples in order: (t_ns int64, ok bool), bit-identical to the
+        per-sample calls and leaving the same clock state. ok is False where ``place`` returns
+        None (a duplicate); t_ns is 0 there.
+
+        Each of counter, t_sensor, device_latency_s is None (None for every sample), a scalar
+        (the same for every sample) or an array of one per sample, where a per-sample None is
+        written as: counter < 0 (e.g. -1; an integer array), t_sensor NaN, device_latency_s
+        NaN. Like ``place``, the counter is used when there is one and the timeline has a
+        modulus, else t_sensor; with neither the sample is its arrival minus latency and does
+        not touch the clock. A non-finite latency (other than NaN) raises OverflowError before
+        any sample is placed."""
+        arrival = np.asarray(arrival_ns)
+        if arrival.dtype.kind not in "iu":
+            raise TypeError(f"arrival_ns must be integer nanoseconds, not {arrival.dtype}")
+        arrival = arrival.astype(np.int64, copy=False)
+        if arrival.ndim != 1:
+            raise ValueError("arrival_ns must be 1-D")
+        n = arrival.size
+        lat = np.full(n, self.latency_ns, np.int64)
+        if device_latency_s is not None:
+            dl = np.broadcast_to(np.asarray(device_latency_s, dtype=np.float64), (n,))
+            dl = np.where(np.isnan(dl), 0.0, dl)                # None (and 0.0, -0.0) -> 0.0
+            if not np.isfinite(dl).all():
+                raise OverflowError("device_latency_s is infinite")
+            lat += np.rint(dl * NS).astype(np.int64)            # round((lat or 0.0) * NS)
+        has = np.zeros(n, np.bool_)
+        device_s = np.zeros(n, np.float64)
+        if counter is not None and self.modulus is not None:
+            c = np.asarray(counter)
+            if c.dtype.kind not in "iu":
+                raise TypeError(f"counter must be integers (negative: none), not {c.dtype}")
+            c = np.broadcast_to(c.astype(np.int64, copy=False), (n,))
+            has = c >= 0
+            device_s = np.where(has, (c % self.modulus) * self.dt, 0.0)
+        if t_sensor is not None:
+            ts = np.broadcast_to(np.asarray(t_sensor, dtype=np.float64), (n,))
+            use = ~has & ~np.isnan(ts)
+            device_s = np.where(use, ts, device_s)
+            has = has | use
+        t = arrival - lat
+        ok = np.ones(n, np.bool_)
+        if has.any():
+            tc, okc = self.clock.update_batch(arrival[has], device_s[has])
+            t[has] = np.where(okc, tc - lat[has], 0)
+            ok[has] = okc
+        return t, ok
 
 
 class ReferenceTimeline:
