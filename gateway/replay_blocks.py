@@ -226,26 +226,13 @@ class BlockReplay:
         return rec[sel], t_ns[sel], cols["dtheta_s"][sel], cols["dv_s"][sel], restarts
 
     def _stamp(self, runner, arrival, cols):
-        """Sample times from the runner's timeline: one batch call when the timeline has one
-        and its epoch does not change in the block, else sample by sample (with the epochs)."""
+        """Sample times from the runner's timeline in one batch (ImuTimeline.place_batch,
+        bit-identical to place per sample), and the epoch after each sample if it changed."""
         tl = runner.timeline
-        counter, t_sensor, lat = cols["counter"], cols["t_sensor"], cols["latency_s"]
         epoch0 = tl.clock.epoch
-        if hasattr(tl, "place_batch") and hasattr(tl.clock, "snapshot"):
-            saved = tl.clock.snapshot()
-            t_ns, ok = tl.place_batch(arrival, counter, t_sensor, lat)
-            if tl.clock.epoch == epoch0:
-                return t_ns, ok, None
-            tl.clock.restore(saved)
-        out = np.zeros(len(arrival), np.int64)
-        ok = np.zeros(len(arrival), bool)
-        epochs = np.zeros(len(arrival), np.int64)
-        for j, args in enumerate(zip(arrival.tolist(), counter.tolist(), t_sensor.tolist(), lat.tolist())):
-            t = tl.place(*args)
-            epochs[j] = tl.clock.epoch
-            if t is not None:
-                out[j], ok[j] = t, True
-        return out, ok, (None if (epochs == epoch0).all() else epochs)
+        t_ns, ok, epochs = tl.place_batch(arrival, cols["counter"], cols["t_sensor"],
+                                          cols["latency_s"], epochs=True)
+        return t_ns, ok, (None if tl.clock.epoch == epoch0 else epochs)
 
     def _bulk_epochs(self, runner, epochs, good, rec) -> list:
         """Pipeline._check_epoch per good sample: a clock jump re-anchored the timeline, so the

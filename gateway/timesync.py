@@ -203,13 +203,14 @@ class ClockModel:
         return t_ns
 
     # ------------------------------------------------------------ batch
-    def update_batch(self, host_ns, device_s) -> tuple[np.ndarray, np.ndarray]:
+    def update_batch(self, host_ns, device_s, epochs: bool = False):
         """``update`` for many samples in order: (t_ns int64, ok bool). ok is False where
         ``update`` returns None (a duplicate); t_ns is 0 there. Bit-identical to calling
         ``update`` per sample, and leaves the model in the same state (counters, stats(),
         epoch, and what later calls return). Runs of ordinary samples (anchored, a step of
         one nominal period, within jump_s of the line) are vectorised; any other sample goes
-        through ``update`` itself."""
+        through ``update`` itself. With ``epochs``, a third array: the epoch after each
+        sample (a re-anchoring only happens in ``update``)."""
         host = np.asarray(host_ns)
         if host.dtype.kind not in "iu":
             raise TypeError(f"host_ns must be integer nanoseconds, not {host.dtype}")
@@ -223,6 +224,7 @@ class ClockModel:
         vector = self.wrap_s is None or bool(self.nominal_dt_s)
         cap = _RUN_MIN
         i = 0
+        changes = [(0, self.epoch)]                 # (first sample, epoch from there)
         while i < n:
             if vector and self._anchored and self._plain(int(host[i]), float(dev[i])):
                 end = min(n, i + cap)
@@ -236,8 +238,13 @@ class ClockModel:
                 ok[i] = False
             else:
                 out[i] = t
+            if self.epoch != changes[-1][1]:
+                changes.append((i, self.epoch))
             i += 1
-        return out, ok
+        if not epochs:
+            return out, ok
+        starts = np.array([c[0] for c in changes] + [n])
+        return out, ok, np.repeat([c[1] for c in changes], np.diff(starts))
 
     def _plain(self, host_ns: int, device_s: float) -> bool:
         """Whether ``update`` would take the ordinary path for this sample (scalar check, so
@@ -574,7 +581,7 @@ class ImuTimeline:
 
 
     def place_batch(self, arrival_ns, counter=None, t_sensor=None,
-                    device_latency_s=None) -> tuple[np.ndarray, np.ndarray]:
+                    device_latency_s=None, epochs: bool = False):
         """``place`` for many samples in order: (t_ns int64, ok bool), bit-identical to the
         per-sample calls and leaving the same clock state. ok is False where ``place`` returns
         None (a duplicate); t_ns is 0 there.
@@ -585,7 +592,8 @@ class ImuTimeline:
         NaN. Like ``place``, the counter is used when there is one and the timeline has a
         modulus, else t_sensor; with neither the sample is its arrival minus latency and does
         not touch the clock. A non-finite latency (other than NaN) raises OverflowError before
-        any sample is placed."""
+        any sample is placed. With ``epochs``, a third array: the clock epoch after each
+        sample (replay restarts the alignment where it changes, Pipeline._check_epoch)."""
         arrival = np.asarray(arrival_ns)
         if arrival.dtype.kind not in "iu":
             raise TypeError(f"arrival_ns must be integer nanoseconds, not {arrival.dtype}")
@@ -616,11 +624,16 @@ class ImuTimeline:
             has = has | use
         t = arrival - lat
         ok = np.ones(n, np.bool_)
+        ep = np.full(n, self.clock.epoch, np.int64)
         if has.any():
-            tc, okc = self.clock.update_batch(arrival[has], device_s[has])
+            tc, okc, epc = self.clock.update_batch(arrival[has], device_s[has], epochs=True)
             t[has] = np.where(okc, tc - lat[has], 0)
             ok[has] = okc
-        return t, ok
+            # a sample without device time keeps the epoch of the clocked sample before it
+            idx = np.flatnonzero(has)
+            before = np.searchsorted(idx, np.arange(n), side="right") - 1
+            ep = np.where(before >= 0, epc[np.maximum(before, 0)], ep)
+        return (t, ok, ep) if epochs else (t, ok)
 
 
 class ReferenceTimeline:

@@ -476,3 +476,18 @@ def test_sliding_hull_rebuilds_where_rounding_breaks_the_shortcut(monkeypatch):
     hull.drop_first(segs[0])
     assert rebuilds
     assert list(zip(hull.hu, hull.hd)) == reference_chain(pts[1:])
+
+
+def test_epochs_give_the_epoch_after_each_sample():
+    """place_batch(epochs=True): what ``clock.epoch`` reads after each per-sample place (the
+    default stream steps the host clock by 0.5 s: a re-anchoring mid-batch)."""
+    arrival, counter = sim_arrays()
+    tl_each, tl_batch = ImuTimeline(200.0, 256), ImuTimeline(200.0, 256)
+    want = []
+    for h, c in zip(arrival.tolist(), counter.tolist()):
+        tl_each.place(h, c, None)
+        want.append(tl_each.clock.epoch)
+    t, ok, epochs = tl_batch.place_batch(arrival, counter, epochs=True)
+    assert epochs.tolist() == want and max(want) >= 1
+    t2, ok2 = ImuTimeline(200.0, 256).place_batch(arrival, counter)
+    assert np.array_equal(t, t2) and np.array_equal(ok, ok2)
