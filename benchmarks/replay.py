@@ -1,10 +1,14 @@
 """Replay and recording costs: `replay --speed max` end to end, and `record` at 2 kHz.
 
 1. replay: `polar-gateway simulate` writes a capture of --minutes (default 10) of a 200 Hz
-   STIM300 and a 10 Hz OCTANS; `polar-gateway replay CAPTURE --speed max --output FILE` runs in
-   a subprocess, timed from start to exit (interpreter start-up, reading, drivers, timesync,
-   engine, JSONL). Prints the real-time factor (captured seconds / wall seconds). --profile adds
-   a cProfile of the same replay in this process, by module, so the time can be placed.
+   STIM300 and a 10 Hz OCTANS; `polar-gateway replay CAPTURE --speed max` runs in a subprocess,
+   timed from start to exit (interpreter start-up, reading, drivers, timesync, engine,
+   publications), without an output file (the summary line: the answer) and with
+   `--output FILE` (every publication as JSONL). Prints the real-time factor (captured seconds /
+   wall seconds). Then, in this process, the block replay by stage (CPU seconds of each
+   gateway.replay_blocks step, the read of the capture separately) and the record-by-record
+   replay it stands for (`replay(..., paced_only=True)`, what --speed 1|N runs), for comparison.
+   --profile adds a cProfile of the block replay, by module.
 2. record: a STIM300 emulator (drivers.emulators.PtyEmulator, align.simulator data) sends
    2000 datagrams/s on a real pty; `polar-gateway record` captures it for --record-s seconds.
    Prints the recorder's CPU (utime + stime from /proc, over the sending period, as % of one
@@ -45,37 +49,89 @@ def bench_replay(tmp: Path, minutes: float, runs: int, profile: bool) -> None:
     gateway("simulate", "--out", str(cap), "--duration", str(minutes * 60), "--seed", "3")
     print(f"simulate: {minutes * 60:.0f} s of data in {time.perf_counter() - t0:.1f} s "
           f"({cap.stat().st_size / 1e6:.1f} MB)")
-    for i in range(runs):
-        out = tmp / f"replay{i}.jsonl"
-        t0 = time.perf_counter()
-        r = gateway("replay", str(cap), "--speed", "max", "--output", str(out))
-        wall = time.perf_counter() - t0
-        s = json.loads(r.stdout.strip().splitlines()[-1])
-        print(f"replay --speed max run {i + 1}: {s['records']} records in {wall:.2f} s = "
-              f"{s['records'] / wall:,.0f} records/s, {minutes * 60 / wall:.0f}x real time; "
-              f"phase {s['phase']}; {out.stat().st_size / 1e6:.0f} MB of JSONL")
+    for output in (False, True):
+        for i in range(runs):
+            out = tmp / f"replay{i}.jsonl"
+            extra = ["--output", str(out)] if output else []
+            t0 = time.perf_counter()
+            r = gateway("replay", str(cap), "--speed", "max", *extra)
+            wall = time.perf_counter() - t0
+            s = json.loads(r.stdout.strip().splitlines()[-1])
+            size = f"; {out.stat().st_size / 1e6:.0f} MB of JSONL" if output else ""
+            print(f"replay --speed max{' --output' if output else ''} run {i + 1}: {s['records']} "
+                  f"records in {wall:.2f} s = {s['records'] / wall:,.0f} records/s, "
+                  f"{minutes * 60 / wall:.0f}x real time; phase {s['phase']}{size}")
+    stages(cap)
     if profile:
-        from gateway.replay import replay
-        pr = cProfile.Profile()
-        with open(os.devnull, "w") as devnull:
-            pr.enable()
-            replay(str(cap), out=devnull)
-            pr.disable()
-        st = pstats.Stats(pr)
-        by_module: dict[str, float] = defaultdict(float)
-        for (file, _line, _fn), (_cc, _nc, tt, _ct, _callers) in st.stats.items():
-            key = file.replace(str(REPO) + "/", "") if str(REPO) in file else \
-                "site-packages/" + file.split("site-packages/")[-1].split("/")[0] if "site-packages" in file \
-                else "python stdlib / builtins"
-            by_module[key] += tt
-        total = sum(by_module.values())
-        print(f"profile (cProfile, own time by file, {total:.1f} s under the profiler):")
-        for key, tt in sorted(by_module.items(), key=lambda x: -x[1])[:15]:
-            print(f"  {tt:6.2f} s {100 * tt / total:5.1f} %  {key}")
-        s = io.StringIO()
-        st.stream = s
-        st.sort_stats("tottime").print_stats(12)
-        print(s.getvalue().split("\n", 7)[-1][:3000])
+        profile_blocks(cap)
+
+
+def stages(cap: Path) -> None:
+    """CPU seconds per step of the block replay (in this process, after the imports), and the
+    record-by-record replay of the same capture."""
+    from align.engine import AlignmentEngine
+    from gateway import capture, replay_blocks
+    from gateway.replay import replay
+    spent: dict[str, float] = defaultdict(float)
+
+    def timed(cls, name, label):
+        fn = getattr(cls, name)
+
+        def wrapper(*a, **k):
+            t = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[label] += time.process_time() - t
+        setattr(cls, name, wrapper)
+        return lambda: setattr(cls, name, fn)
+
+    B = replay_blocks.BlockReplay
+    undo = [timed(capture.Capture, "record_arrays", "read the capture (record_arrays)")
+            if hasattr(capture.Capture, "record_arrays") else lambda: None,
+            timed(B, "_bulk_imu", "IMU: bulk decode + timesync"), timed(B, "_stamp", "  of which timesync"),
+            timed(B, "_other_devices", "OCTANS: read by read through its runner"),
+            timed(B, "_engine_input", "engine input"), timed(B, "_with_states", "state marks"),
+            timed(AlignmentEngine, "add_block", "engine (add_block)"),
+            timed(AlignmentEngine, "_resolve_marks", "  of which state attitudes"),
+            timed(AlignmentEngine, "add_reference", "  of which add_reference"),
+            timed(B, "_publish", "publication queue"), timed(B, "_health", "health")]
+    t0 = time.process_time()
+    replay(str(cap))
+    total = time.process_time() - t0
+    for u in undo:
+        u()
+    print(f"block replay in this process, no output: {total:.3f} s CPU (timing wrappers included)")
+    for label, sec in spent.items():
+        print(f"  {sec:6.3f} s  {label}")
+    t0 = time.process_time()
+    replay(str(cap), paced_only=True)
+    print(f"record-by-record replay (paced_only, what --speed 1|N runs) in this process, no output: "
+          f"{time.process_time() - t0:.2f} s CPU")
+
+
+def profile_blocks(cap: Path) -> None:
+    from gateway.replay import replay
+    pr = cProfile.Profile()
+    with open(os.devnull, "w") as devnull:
+        pr.enable()
+        replay(str(cap), out=devnull)
+        pr.disable()
+    st = pstats.Stats(pr)
+    by_module: dict[str, float] = defaultdict(float)
+    for (file, _line, _fn), (_cc, _nc, tt, _ct, _callers) in st.stats.items():
+        key = file.replace(str(REPO) + "/", "") if str(REPO) in file else \
+            "site-packages/" + file.split("site-packages/")[-1].split("/")[0] if "site-packages" in file \
+            else "python stdlib / builtins"
+        by_module[key] += tt
+    total = sum(by_module.values())
+    print(f"profile of the block replay with --output (cProfile, own time by file, {total:.1f} s under the profiler):")
+    for key, tt in sorted(by_module.items(), key=lambda x: -x[1])[:15]:
+        print(f"  {tt:6.2f} s {100 * tt / total:5.1f} %  {key}")
+    s = io.StringIO()
+    st.stream = s
+    st.sort_stats("tottime").print_stats(12)
+    print(s.getvalue().split("\n", 7)[-1][:3000])
 
 
 def cpu_s(pid: int) -> float:
