@@ -74,6 +74,14 @@ def _project_out(t, vectors, order):
     if order < 0:
         return vectors
     tau = t / max(t[-1], 1e-9)
+    if order <= 1:
+        # the least-squares line (or constant) in closed form, about the means
+        dv = vectors - vectors.mean(axis=0)
+        if order == 0:
+            return dv
+        dtau = tau - tau.mean()
+        slope = (dtau @ dv) / (dtau @ dtau)
+        return dv - dtau[:, None] * slope
     basis = np.vander(tau, order + 1, increasing=True)
     coef, *_ = np.linalg.lstsq(basis, vectors, rcond=None)
     return vectors - basis @ coef
@@ -119,9 +127,28 @@ class CoarseAligner:
         self._p = np.zeros(3)          # running P_b0
         self._t = 0.0
         self._next_keep = decimation_s
-        self._rows_t: list[float] = []
-        self._rows_v: list[np.ndarray] = []
-        self._rows_p: list[np.ndarray] = []
+        # the decimated samples, a block per add()
+        self._blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def _rows(self, i, width):
+        if not self._blocks:
+            return np.zeros((0,) + width)
+        return np.concatenate([b[i] for b in self._blocks])
+
+    @property
+    def _rows_t(self):
+        """Times of the decimated samples (n,)."""
+        return self._rows(0, ())
+
+    @property
+    def _rows_v(self):
+        """V_b0 at the decimated samples (n, 3)."""
+        return self._rows(1, (3,))
+
+    @property
+    def _rows_p(self):
+        """P_b0 at the decimated samples (n, 3)."""
+        return self._rows(2, (3,))
 
     @property
     def elapsed(self):
@@ -134,18 +161,18 @@ class CoarseAligner:
         v_prev = np.vstack([self._v[None, :], v[:-1]])
         p = self._p + np.cumsum(0.5 * (v + v_prev) * dt[:, None], axis=0)
         t = self._t + np.cumsum(dt)
-        keep = []
+        targets = []
         # Decimate at fixed times, with half a sample of slack, so that rounding in the running
         # time can never move a kept sample: the solution does not depend on the chunking.
-        slack = 0.5 * float(np.min(dt))
-        while self._next_keep - slack <= t[-1]:
-            keep.append(int(np.searchsorted(t, self._next_keep - slack)))
+        slack = 0.5 * float(dt.min())
+        t_end = float(t[-1])
+        while self._next_keep - slack <= t_end:
+            targets.append(self._next_keep - slack)
             self._next_keep += self.decimation_s
-        for k in keep:
-            self._rows_t.append(float(t[k]))
-            self._rows_v.append(v[k])
-            self._rows_p.append(p[k])
-        self._v, self._p, self._t = v[-1], p[-1], float(t[-1])
+        if targets:
+            keep = np.searchsorted(t, targets)
+            self._blocks.append((t[keep], v[keep], p[keep]))
+        self._v, self._p, self._t = v[-1], p[-1], t_end
 
     def smoothing_lengths(self, span_s):
         """Moving-average lengths (decimated samples) used for a span: at most a third of it, so

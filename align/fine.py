@@ -33,14 +33,15 @@ Multisensor Integrated Navigation Systems", 2nd ed., ch. 14 (error-state feedbac
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import earth, kalman
 from .navframes import NavFrame
-from .rotations import cross, mat_from_quat, quat_from_rotvec, rot_z, skew, unskew
-from .strapdown import Strapdown
+from .rotations import mat_from_quat, rot_z, skew
+from .strapdown import _CROSS, Strapdown, _quat_from_rotvec_scalar
 
 N_STATES = 22
 PHI, DV, DP, EPS, NAB, PSI, EPSR, TAU = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12),
@@ -49,6 +50,11 @@ DEG = np.pi / 180.0
 DPH = DEG / 3600.0
 UG = 1e-6 * earth.G0
 MOTIONS = ("auto", "reference", "sway", "zero")
+# (row, col) of the skew entries written by FineAligner._predict, in its value order:
+# -skew(w_in) at (PHI, PHI), skew(f_n) at (DV, PHI), -skew(2 w_ie + w_en) at (DV, DV).
+_SKEW_ENTRIES = [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1),
+                 (3, 1), (3, 2), (4, 0), (4, 2), (5, 0), (5, 1),
+                 (3, 4), (3, 5), (4, 3), (4, 5), (5, 3), (5, 4)]
 
 
 @dataclass
@@ -107,6 +113,29 @@ class FineAligner:
         self.tau = 0.0
         self.p = self._initial_cov(cov_phi_n)
         self.q_cont = self._process_noise()
+        self._q_dyn = self.q_cont[:15, :15].copy()       # the states with dynamics (see _predict)
+        self._r_one = np.eye(3) * (cfg.ref_noise_deg * DEG) ** 2
+        self._eye3 = np.eye(3)
+        self._h_dv = np.zeros((3, N_STATES))
+        self._h_dv[:, DV] = np.eye(3)
+        self._h_dp = np.zeros((3, N_STATES))
+        self._h_dp[:, DP] = np.eye(3)
+        self._h_att = np.zeros((3, N_STATES))              # H of the attitude measurement, w = 0
+        self._h_att[:, PHI] = np.eye(3)
+        self._h_att[:, PSI] = -np.eye(3)
+        self._y_sel = np.zeros((4, N_STATES))              # (phi - psi, tau) of the state
+        self._y_sel[:3, PHI] = np.eye(3)
+        self._y_sel[:3, PSI] = -np.eye(3)
+        self._y_sel[3, 21] = 1.0
+        self._half_cross = 0.5 * _CROSS
+        self._f_template = np.zeros((15, 15))
+        self._f_template[DP, DV] = np.eye(3)
+        self._skew_flat = np.array([r * 15 + c for r, c in _SKEW_ENTRIES])
+        self._phi_template = np.eye(N_STATES)
+        self._transport_key = None
+        self._transport_value = None
+        self._r_motion = {"sway": np.diag([cfg.sway_amplitude_m, cfg.sway_amplitude_m, cfg.heave_amplitude_m]) ** 2,
+                          "zero": np.eye(3) * cfg.zero_velocity_sigma_mps**2}
         self.counters = {"ref_used": 0, "ref_gated": 0, "motion_gated": 0, "updates": 0}
         self.last_nis = None
         self.failed_reason = None
@@ -140,140 +169,228 @@ class FineAligner:
     # ----- frames ----------------------------------------------------------------------------
     def mat_in(self, t):
         """C_i^n at times t: C_e^n C_i^e(t), the earth having turned by w_ie t since t = 0."""
+        if np.ndim(t) == 0:
+            c, s = math.cos(earth.RATE * float(t)), math.sin(earth.RATE * float(t))
+            return self.mat_ne @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
         return self.mat_ne @ rot_z(-earth.RATE * np.asarray(t, dtype=float))
 
     def omega_ie_n(self):
         return self.mat_ne @ earth.OMEGA_IE_E
+
+    def _transport(self):
+        """frame.transport_matrix at the current C_e^n. The next step starts from the C_e^n that
+        the covariance propagation of this one used, so the last one is kept (keyed by value)."""
+        key = self.mat_ne.tobytes()
+        if self._transport_key != key:
+            self._transport_key = key
+            self._transport_value = self.frame.transport_matrix(self.mat_ne, self.alt)
+        return self._transport_value
+
+    def _mat_in_split(self):
+        """C_i^n(t) = cos(w t) A + sin(w t) B + D (rot_z(-w t) split): returns the stacks
+        [A; B; D] (9, 3) and [A | B | D] (3, 9)."""
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self.mat_ne.tolist()
+        a = [[m00, m01, 0.0], [m10, m11, 0.0], [m20, m21, 0.0]]
+        b = [[-m01, m00, 0.0], [-m11, m10, 0.0], [-m21, m20, 0.0]]
+        d = [[0.0, 0.0, m02], [0.0, 0.0, m12], [0.0, 0.0, m22]]
+        return np.array(a + b + d), np.array([a[i] + b[i] + d[i] for i in range(3)])
 
     # ----- one filter step -------------------------------------------------------------------
     def step(self, t, dt, dtheta_b, dv_b, refs: list[RefSample]):
         """Propagate over the IMU samples (ending at times t, intervals dt), then update."""
         if self.failed_reason:
             return
-        transport = self.frame.transport_matrix(self.mat_ne, self.alt)
-        if not np.all(np.isfinite(transport)) or np.max(np.abs(transport)) > 1.0:
+        transport = self._transport()
+        if not np.isfinite(transport).all() or abs(transport).max() > 1.0:
             # 1 rad/s of frame rate per m/s of velocity: only a tan L at the pole gets here.
             self.failed_reason = f"{self.frame.name} transport rate overflowed (tan L at latitude)"
             return
-        traj = self._mechanise(t, dt, dtheta_b, dv_b)
-        if not all(np.all(np.isfinite(x)) for x in (traj["mat_nb"], traj["v"], self.mat_ne)):
+        traj = self._mechanise(t, dt, dtheta_b, dv_b, transport, np.array([r.t for r in refs]))
+        if not traj["finite"]:
             self.failed_reason = f"{self.frame.name} mechanisation overflowed (non-finite attitude)"
             return
         self._predict(traj)
         self._update_attitude(traj, refs)
         self._update_motion(traj, refs)
         self._feedback()
-        self.mat_nb = self.mat_in(self.t) @ mat_from_quat(self.strap.q)
+        self.mat_nb = self.mat_in(self.t) @ _mat_from_quat_scalar(self.strap.q)
 
-    def _mechanise(self, t, dt, dtheta_b, dv_b):
-        """Strapdown over one step: attitude, velocity, displacement at every sample."""
-        dtheta = dtheta_b - self.bias_gyro * dt[:, None]
-        dv = dv_b - self.bias_accel * dt[:, None]
-        q_end, dv_i = self.strap.process(dtheta, dv)
-        mat_in_mid = self.mat_in(t - 0.5 * dt)
-        dv_n = np.einsum("nij,nj->ni", mat_in_mid, dv_i)
-        w_en = self.frame.transport_matrix(self.mat_ne, self.alt) @ self.v_n
+    def _mechanise(self, t, dt, dtheta_b, dv_b, transport, t_query):
+        """Strapdown over one step: attitude and velocity at every sample, displacement at the end.
+
+        Works on component-major stacks (see align.strapdown). What the updates need of the
+        per-sample attitude (C_b^n, w_nb^n and v^n linearly interpolated at the times t_query,
+        and the mean C_b^n over the step) is formed from the bracketing samples and weighted sums,
+        without C_b^n at every sample: traj["at_query"] (15, m) holds C_b^n row-major (rows 0-8),
+        w_nb^n (9-11) and v^n (12-14).
+        """
+        n = len(t)
+        th = dtheta_b.T - np.multiply.outer(self.bias_gyro, dt)
+        dv = dv_b.T - np.multiply.outer(self.bias_accel, dt)
+        _, mats, dv_i = self.strap.process_cols(th, dv)
+        # C_i^n(t) = cos(w t) A + sin(w t) B + D: weights (cos, sin, 1) at the sample mid-times
+        # (velocity) and ends (attitude)
+        split, split_h = self._mat_in_split()
+        ang = np.empty((2, n))
+        np.multiply(earth.RATE, t - 0.5 * dt, out=ang[0])
+        np.multiply(earth.RATE, t, out=ang[1])
+        wts = np.empty((2, 3, n))
+        np.cos(ang, out=wts[:, 0])
+        np.sin(ang, out=wts[:, 1])
+        wts[:, 2] = 1.0
+        dv_n = split_h @ (wts[0][:, None, :] * dv_i[None, :, :]).reshape(9, n)
+        w_en = transport @ self.v_n
         w_cor = 2.0 * self.omega_ie_n() + w_en
-        v_nc = self.v_n + np.cumsum(dv_n + self.g_n * dt[:, None], axis=0)
-        v_prev = np.vstack([self.v_n[None, :], v_nc[:-1]])
-        v = v_nc - np.cumsum(cross(w_cor, v_prev) * dt[:, None], axis=0)
-        v_prev = np.vstack([self.v_n[None, :], v[:-1]])
-        p = self.p_n + np.cumsum(0.5 * (v + v_prev) * dt[:, None], axis=0)
-        mat_nb = np.einsum("nij,njk->nik", self.mat_in(t), mat_from_quat(q_end))
-        span = float(np.sum(dt))
+        v_buf = np.empty((3, n + 1))
+        v_buf[:, 0] = self.v_n
+        v_nc = v_buf[:, 1:]
+        np.cumsum(dv_n + np.multiply.outer(self.g_n, dt), axis=1, out=v_nc)
+        v_nc += self.v_n[:, None]
+        v = v_nc - np.cumsum((_skew_scalar(w_cor) @ v_buf[:, :-1]) * dt, axis=1)
+        v_buf[:, 1:] = v
+        span = float(dt.sum())
         self.t = float(t[-1])
-        self.v_n, self.p_n = v[-1].copy(), p[-1].copy()
+        self.v_n = v[:, -1].copy()
+        self.p_n = self.p_n + (0.5 * (v_buf[:, 1:] + v_buf[:, :-1])) @ dt
+        # C_b^n at the sample ends is C_i^n(t_k) C_b^i(k); its mean over the step from the sums
+        # sum_k (cos, sin, 1)(w t_k) C_b^i(k).
+        sums = (mats[:, 1:] @ wts[1].T).T.reshape(9, 3)
+        mat_nb_mean = (split_h @ sums) / n
+        # bracketing samples of the query times, and the weights of the later one
+        if n == 1:
+            k = np.zeros(len(t_query), dtype=np.intp)      # one sample: no interpolation
+            a = np.zeros(len(t_query))
+            idx = np.concatenate([k, k])
+        else:
+            k = np.minimum(np.maximum(np.searchsorted(t, t_query), 1), n - 1)
+            a = np.minimum(np.maximum((t_query - t[k - 1]) / (t[k] - t[k - 1]), 0.0), 1.0)
+            idx = np.concatenate([k - 1, k])              # sample indices (0 .. n-1)
+        m2 = len(idx)
+        y = (split @ mats[:, idx + 1].reshape(3, 3 * m2)).reshape(3, 9, m2)
+        at = np.empty((15, m2))
+        mat_q = at[:9]
+        wq = wts[1][:, idx]
+        np.add(wq[0] * y[0] + wq[1] * y[1], y[2], out=mat_q)
         # The navigation frame turns with the transport rate (tan L lives here for 'conventional').
-        self.mat_ne = mat_from_quat(quat_from_rotvec(-w_en * span)) @ self.mat_ne
-        w_ib_n = np.einsum("nij,nj->ni", mat_nb, dtheta / dt[:, None])
-        w_nb_n = w_ib_n - (self.omega_ie_n() + w_en)
-        return {"t": t, "dt": dt, "mat_nb": mat_nb, "v": v, "p": p, "w_nb_n": w_nb_n,
-                "f_n": np.sum(dv_n, axis=0) / span, "mat_nb_mean": np.mean(mat_nb, axis=0),
-                "w_en": w_en, "span": span}
+        self.mat_ne = _mat_from_quat_scalar(_quat_from_rotvec_scalar(*(-w_en * span).tolist())) @ self.mat_ne
+        finite = bool(np.isfinite(mats).all() and np.isfinite(v).all() and np.isfinite(self.mat_ne).all())
+        w_ib_n = (mat_q.reshape(3, 3, m2) * (th[:, idx] / dt[idx])[None, :, :]).sum(axis=1)
+        np.subtract(w_ib_n, (self.omega_ie_n() + w_en)[:, None], out=at[9:12])
+        at[12:15] = v[:, idx]
+        m = len(t_query)
+        at_query = (1 - a) * at[:, :m] + a * at[:, m:]
+        return {"finite": finite, "at_query": at_query, "f_n": dv_n.sum(axis=1) / span,
+                "mat_nb_mean": mat_nb_mean, "w_en": w_en, "span": span}
 
     def _predict(self, traj):
-        f = np.zeros((N_STATES, N_STATES))
+        """Covariance over the step. Only the first 15 states (phi, dv, dp, eps, nabla) carry
+        dynamics with noise; psi, eps_r, tau propagate exactly (psi' = eps_r, no noise), so the van
+        Loan exponential runs on the 15-state block alone (30 x 30 instead of 44 x 44)."""
+        span = traj["span"]
         w_ie = self.omega_ie_n()
-        w_in = w_ie + traj["w_en"]
+        w_en = traj["w_en"]
         c_nb = traj["mat_nb_mean"]
-        f[PHI, PHI] = -skew(w_in)
-        f[PHI, DV] = self.frame.transport_matrix(self.mat_ne, self.alt)
+        f = self._f_template.copy()                        # holds f[DP, DV] = I
+        # -skew(w_in) at (PHI, PHI), skew(f_n) at (DV, PHI), -skew(2 w_ie + w_en) at (DV, DV)
+        wx, wy, wz = (w_ie + w_en).tolist()
+        fx, fy, fz = traj["f_n"].tolist()
+        cx, cy, cz = (2.0 * w_ie + w_en).tolist()
+        f.flat[self._skew_flat] = [wz, -wy, -wz, wx, wy, -wx, -fz, fy, fz, -fx, -fy, fx,
+                                   cz, -cy, -cz, cx, cy, -cx]
+        f[PHI, DV] = self._transport()
         f[PHI, EPS] = -c_nb
-        f[DV, PHI] = skew(traj["f_n"])
-        f[DV, DV] = -skew(2.0 * w_ie + traj["w_en"])
         f[DV, NAB] = c_nb
-        f[DP, DV] = np.eye(3)
-        f[PSI, EPSR] = np.eye(3)
-        phi, qd = kalman.discretize(f, self.q_cont, traj["span"])
-        self.p = kalman.predict(self.p, phi, qd)
-        self.psi = self.psi + self.eps_r * traj["span"]
+        phi_dyn, qd_dyn = kalman.discretize(f, self._q_dyn, span)
+        phi = self._phi_template.copy()
+        phi[:15, :15] = phi_dyn
+        phi[PSI, EPSR] = self._eye3 * span
+        # kalman.predict with Qd zero outside the 15-state block
+        p = phi @ self.p @ phi.T
+        p[:15, :15] += qd_dyn
+        self.p = 0.5 * (p + p.T)
+        self.psi = self.psi + self.eps_r * span
         self.x = np.zeros(N_STATES)
 
-    def _interp(self, traj, key, t):
-        """Linear interpolation of a per-sample quantity at times t (clamped to the step)."""
-        ts, val = traj["t"], traj[key]
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        if len(ts) == 1:
-            return np.repeat(val[:1], len(t), axis=0)
-        k = np.clip(np.searchsorted(ts, t), 1, len(ts) - 1)
-        a = np.clip((t - ts[k - 1]) / (ts[k] - ts[k - 1]), 0.0, 1.0)
-        a = a.reshape((-1,) + (1,) * (val.ndim - 1))
-        return (1 - a) * val[k - 1] + a * val[k]
+    def _ref_mats_cols(self, mat_gb, has_heading, mat_s):
+        """The references' attitudes in n as (3, 3, m), from C_b^g (m, 3, 3); where heading is
+        missing (has_heading False), the SINS heading (mat_s, (3, 3, m)) fills in."""
+        mat_ng = self.mat_ne @ self.mat_ge_site.T
+        mats = np.matmul(mat_ng, mat_gb).transpose(1, 2, 0)
+        if not all(has_heading):
+            # Keep the reference's level; turn about n-up so the forward axes agree.
+            ang = np.arctan2(mats[0, 1], mats[1, 1]) - np.arctan2(mat_s[0, 1], mat_s[1, 1])
+            c, s = np.cos(ang), np.sin(ang)
+            row0 = np.where(has_heading, mats[0], c * mats[0] - s * mats[1])
+            row1 = np.where(has_heading, mats[1], s * mats[0] + c * mats[1])
+            mats = np.stack([row0, row1, mats[2]])
+        return mats
 
     def _ref_mats_nb(self, refs, mats_nb_sins):
         """The references' attitudes in n; where heading is missing, the SINS heading fills in."""
-        mat_ng = self.mat_ne @ self.mat_ge_site.T
-        mats = np.einsum("ij,njk->nik", mat_ng, np.array([r.mat_gb for r in refs]))
-        for i, r in enumerate(refs):
-            if not r.has_heading:
-                # Keep the reference's level; turn about n-up so the forward axes agree.
-                fwd_r, fwd_s = mats[i][:, 1], mats_nb_sins[i][:, 1]
-                ang = np.arctan2(fwd_r[0], fwd_r[1]) - np.arctan2(fwd_s[0], fwd_s[1])
-                mats[i] = rot_z(ang) @ mats[i]
-        return mats
+        mat_gb = np.array([r.mat_gb for r in refs])
+        has_heading = np.array([r.has_heading for r in refs])
+        mat_s = np.asarray(mats_nb_sins, dtype=float).transpose(1, 2, 0)
+        return self._ref_mats_cols(mat_gb, has_heading, mat_s).transpose(2, 0, 1)
 
     def _ref_mat_nb(self, ref: RefSample, mat_nb_sins):
-        return self._ref_mats_nb([ref], mat_nb_sins[None])[0]
-
-    def _attitude_measurements(self, traj, refs):
-        """Innovations (n, 3) and Jacobians (n, 3, N) of the attitude measurements."""
-        t = np.array([r.t for r in refs])
-        mat_s = self._interp(traj, "mat_nb", t)
-        mat_r = self._ref_mats_nb(refs, mat_s)
-        w = self._interp(traj, "w_nb_n", t)
-        z = unskew(np.eye(3) - np.einsum("nij,nkj->nik", mat_s, mat_r))
-        h = np.zeros((len(refs), 3, N_STATES))
-        h[:, :, PHI] = np.eye(3)
-        h[:, :, PSI] = -np.eye(3)
-        h[:, :, TAU] = -w[:, :, None]
-        e = z + self.psi + self.tau * w
-        return e, h
+        return self._ref_mats_nb([ref], np.asarray(mat_nb_sins)[None])[0]
 
     def _update_attitude(self, traj, refs):
-        """Gate every reference sample, then one update with the mean of the accepted ones."""
+        """Gate every reference sample, then one update with the mean of the accepted ones.
+
+        Measurement: z = unskew(I - C_b^n(SINS) C_b^n(ref)^T) = phi - psi - dtau w_nb^n at the
+        reference's time, innovation e = z + psi + tau w. The Jacobian of one sample is
+        H = [I, -I, -w] on (phi, psi, tau): with y = (phi - psi, tau) of covariance
+        [[S0, u], [u^T, P_tt]], its innovation covariance is S0 - u w^T - w u^T + P_tt w w^T + R,
+        formed per sample without the 22-state products."""
+        if not refs:
+            return
         c = self.cfg
-        for rows, group in ((slice(0, 3), [r for r in refs if r.has_heading]),
-                            (slice(0, 2), [r for r in refs if not r.has_heading])):
-            if not group:
-                continue
-            e, h = self._attitude_measurements(traj, group)
-            e, h = e[:, rows], h[:, rows]
-            r_one = np.eye(e.shape[1]) * (c.ref_noise_deg * DEG) ** 2
-            s = np.einsum("nij,jk,nlk->nil", h, self.p, h) + r_one
+        has_heading = [r.has_heading for r in refs]
+        at = traj["at_query"]
+        mat_s = at[:9].reshape(3, 3, -1)
+        mat_r = self._ref_mats_cols(np.array([r.mat_gb for r in refs]), has_heading, mat_s)
+        # unskew of -C(SINS) C(ref)^T: the cross products of matching columns, summed
+        prod = np.einsum("ikm,jkm->ijm", mat_s, mat_r).reshape(9, -1)
+        w_all = at[9:12]
+        e_all = (self._half_cross @ prod + self.psi[:, None] + self.tau * w_all).T
+        w_all = w_all.T
+        groups = [(3, None)] if all(has_heading) else [(3, np.array(has_heading)), (2, ~np.array(has_heading))]
+        for nrows, sel in groups:
+            if sel is None:
+                e, w = e_all, w_all
+            else:
+                if not np.any(sel):
+                    continue
+                e, w = e_all[sel, :nrows], w_all[sel]
+            p = self.p
+            y_cov = self._y_sel @ p @ self._y_sel.T               # cov of (phi - psi, tau)
+            wr = w[:, :nrows]
+            uw = y_cov[3, :nrows][None, :, None] * wr[:, None, :]
+            s = (y_cov[:nrows, :nrows] + self._r_one[:nrows, :nrows]) - uw - uw.transpose(0, 2, 1) \
+                + y_cov[3, 3] * (wr[:, :, None] * wr[:, None, :])
             nis = np.einsum("ni,ni->n", e, np.linalg.solve(s, e[:, :, None])[:, :, 0])
-            ok = nis <= kalman.chi2_quantile(c.gate_probability, e.shape[1])
-            self.counters["ref_gated"] += int(np.sum(~ok))
-            n = int(np.sum(ok))
+            ok = nis <= kalman.chi2_quantile(c.gate_probability, nrows)
+            n = int(np.count_nonzero(ok))
+            self.counters["ref_gated"] += len(ok) - n
             if n == 0:
                 continue
-            h_mean = h[ok].mean(axis=0)
-            self.x, self.p = kalman.update(self.x, self.p, e[ok].mean(axis=0) - h_mean @ self.x, h_mean, r_one / n)
+            if n < len(ok):
+                e, w = e[ok], w[ok]
+            h_mean = self._h_att[:nrows].copy()
+            h_mean[:, 21] = -(w[:, :nrows].sum(axis=0) / n)
+            self.x, self.p = kalman.update(self.x, self.p, e.sum(axis=0) / n - h_mean @ self.x, h_mean,
+                                           self._r_one[:nrows, :nrows] / n)
             self.counters["ref_used"] += n
             self.counters["updates"] += 1
 
     def _motion_mode(self, refs):
         mode = self.cfg.motion
-        has_speed = any(r.speed_vessel is not None for r in refs)
+        has_speed = False
+        for r in refs:
+            if r.speed_vessel is not None:
+                has_speed = True
+                break
         if mode == "auto":
             return "reference" if has_speed else "sway"
         if mode == "reference" and not has_speed:
@@ -284,33 +401,28 @@ class FineAligner:
         c = self.cfg
         mode = self._motion_mode(refs)
         self.motion_used = mode
-        h = np.zeros((3, N_STATES))
         if mode == "reference":
-            zs = []
-            for ref in refs:
-                if ref.speed_vessel is None:
-                    continue
-                mat_nb = self._interp(traj, "mat_nb", ref.t)[0]
-                fwd = mat_nb[:, 1].copy()
-                fwd[2] = 0.0
-                fwd /= np.linalg.norm(fwd)
-                port = np.array([-fwd[1], fwd[0], 0.0])
-                surge, sway, heave = ref.speed_vessel
-                v_ref = surge * fwd + sway * port + np.array([0.0, 0.0, heave])
-                zs.append(self._interp(traj, "v", ref.t)[0] - v_ref)
-            z = np.mean(zs, axis=0)
-            h[:, DV] = np.eye(3)
-            r = np.eye(3) * c.ref_speed_noise_mps**2 / len(zs)
+            with_speed = [r for r in refs if r.speed_vessel is not None]
+            at = traj["at_query"][:, [i for i, r in enumerate(refs) if r.speed_vessel is not None]]
+            surge, sway, heave = np.array([r.speed_vessel for r in with_speed]).T
+            f0, f1 = at[1], at[4]                                  # forward axis, levelled
+            norm = np.sqrt(f0 * f0 + f1 * f1)
+            f0, f1 = f0 / norm, f1 / norm
+            v_ref = np.stack([surge * f0 + sway * -f1, surge * f1 + sway * f0, heave])
+            z = np.mean(at[12:15] - v_ref, axis=1)
+            h, rows = self._h_dv, DV
+            r = np.eye(3) * c.ref_speed_noise_mps**2 / len(with_speed)
         elif mode == "sway":
             z = self.p_n
-            h[:, DP] = np.eye(3)
-            r = np.diag([c.sway_amplitude_m, c.sway_amplitude_m, c.heave_amplitude_m]) ** 2
+            h, rows = self._h_dp, DP
+            r = self._r_motion["sway"]
         else:
             z = self.v_n
-            h[:, DV] = np.eye(3)
-            r = np.eye(3) * c.zero_velocity_sigma_mps**2
-        e = z - h @ self.x
-        s = kalman.innovation_cov(self.p, h, r)
+            h, rows = self._h_dv, DV
+            r = self._r_motion["zero"]
+        # h selects three states: h x and h P h^T are those entries
+        e = z - self.x[rows]
+        s = self.p[rows, rows] + r
         self.last_nis = kalman.nis(e, s)
         if self.last_nis > kalman.chi2_quantile(c.gate_probability, 3):
             self.counters["motion_gated"] += 1
@@ -328,7 +440,7 @@ class FineAligner:
         self.bias_accel = self.bias_accel + x[NAB]
         self.psi = self.psi + x[PSI]
         self.eps_r = self.eps_r + x[EPSR]
-        self.tau = self.tau + float(x[TAU][0])
+        self.tau = self.tau + float(x[21])
         self.x = np.zeros(N_STATES)
 
     # ----- read-out --------------------------------------------------------------------------
@@ -338,3 +450,17 @@ class FineAligner:
     def mat_eb(self, mat_nb=None):
         """C_b^e of the current (or a given) C_b^n."""
         return self.mat_ne.T @ (self.mat_nb if mat_nb is None else mat_nb)
+
+
+def _mat_from_quat_scalar(q):
+    """rotations.mat_from_quat of one quaternion (w, x, y, z), in plain floats."""
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _skew_scalar(v):
+    """rotations.skew of one 3-vector, in plain floats."""
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])

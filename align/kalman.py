@@ -15,14 +15,45 @@ pyins.kalman and navlie (designs compared in ../shared/research/anchors.md).
 """
 from __future__ import annotations
 
+import functools
 import math
 from statistics import NormalDist
 
 import numpy as np
 
 
+# Taylor coefficients 1/k!, k = 0..15, grouped for the Paterson-Stockmeyer evaluation below.
+_TAYLOR = np.array([1.0 / math.factorial(k) for k in range(16)]).reshape(4, 4)
+
+
 def expm(a):
-    """Matrix exponential by scaling and squaring of a degree-14 Taylor series."""
+    """Matrix exponential by scaling and squaring of a degree-15 Taylor series.
+
+    The series is evaluated in Paterson-Stockmeyer form, sum_j (X^4)^j B_j with B_j a
+    combination of I, X, X^2, X^3: six matrix products instead of fifteen. The scaling brings the
+    1-norm to at most 1/4, where the truncation error (1/4)^16 / 16! is far below rounding.
+    """
+    a = np.asarray(a, dtype=float)
+    n = a.shape[0]
+    norm = float(np.abs(a).sum(axis=1).max()) if a.size else 0.0
+    squarings = int(math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
+    powers = np.empty((4, n, n))
+    powers[0] = _identity(n)
+    np.multiply(a, 2.0**-squarings, out=powers[1])
+    np.matmul(powers[1], powers[1], out=powers[2])
+    np.matmul(powers[2], powers[1], out=powers[3])
+    x4 = powers[2] @ powers[2]
+    b = (_TAYLOR @ powers.reshape(4, n * n)).reshape(4, n, n)
+    result = b[3]
+    for j in (2, 1, 0):
+        result = x4 @ result + b[j]
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
+def expm_taylor(a):
+    """The plain form of expm (degree-14 Taylor series term by term): a reference for tests."""
     a = np.asarray(a, dtype=float)
     norm = np.max(np.sum(np.abs(a), axis=1)) if a.size else 0.0
     squarings = max(0, int(math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0)
@@ -41,10 +72,10 @@ def discretize(f, q, dt):
     """(Phi, Qd) of dx = F x dt + w, E[w w^T] = Q dt, over a step dt (van Loan)."""
     n = f.shape[0]
     block = np.zeros((2 * n, 2 * n))
-    block[:n, :n] = -f
-    block[:n, n:] = q
-    block[n:, n:] = f.T
-    e = expm(block * dt)
+    np.multiply(f, -dt, out=block[:n, :n])
+    np.multiply(q, dt, out=block[:n, n:])
+    np.multiply(f.T, dt, out=block[n:, n:])
+    e = expm(block)
     phi = e[n:, n:].T
     qd = phi @ e[:n, n:]
     return phi, 0.5 * (qd + qd.T)
@@ -59,25 +90,109 @@ def innovation_cov(p, h, r):
     return h @ p @ h.T + r
 
 
+def _not_pd():
+    return np.linalg.LinAlgError("Matrix is not positive definite")
+
+
+def _spd_inverse_small(s):
+    """S^-1 = L^-T L^-1 of a symmetric positive definite 1x1, 2x2 or 3x3 matrix (lower triangle
+    used), through its Cholesky factor L, in plain floats: numpy's call overhead dominates at this
+    size. Returns nested lists."""
+    n = len(s)
+    if n == 1:
+        s00 = s[0][0]
+        if not s00 > 0.0:
+            raise _not_pd()
+        return [[1.0 / s00]]
+    if n == 2:
+        (s00, _), (s10, s11) = s
+        if not s00 > 0.0:
+            raise _not_pd()
+        l00 = math.sqrt(s00)
+        l10 = s10 / l00
+        d1 = s11 - l10 * l10
+        if not d1 > 0.0:
+            raise _not_pd()
+        l11 = math.sqrt(d1)
+        # M = L^-1 (lower triangular)
+        m00, m11 = 1.0 / l00, 1.0 / l11
+        m10 = -l10 * m00 * m11
+        return [[m00 * m00 + m10 * m10, m10 * m11], [m10 * m11, m11 * m11]]
+    (s00, _, _), (s10, s11, _), (s20, s21, s22) = s
+    if not s00 > 0.0:
+        raise _not_pd()
+    l00 = math.sqrt(s00)
+    l10, l20 = s10 / l00, s20 / l00
+    d1 = s11 - l10 * l10
+    if not d1 > 0.0:
+        raise _not_pd()
+    l11 = math.sqrt(d1)
+    l21 = (s21 - l20 * l10) / l11
+    d2 = s22 - l20 * l20 - l21 * l21
+    if not d2 > 0.0:
+        raise _not_pd()
+    l22 = math.sqrt(d2)
+    m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    m10 = -l10 * m00 * m11
+    m21 = -l21 * m11 * m22
+    m20 = -(l20 * m00 + l21 * m10) * m22
+    # (M^T M)_ij = sum_k M_ki M_kj over k >= max(i, j)
+    i01 = m10 * m11 + m20 * m21
+    i02 = m20 * m22
+    i12 = m21 * m22
+    return [[m00 * m00 + m10 * m10 + m20 * m20, i01, i02],
+            [i01, m11 * m11 + m21 * m21, i12],
+            [i02, i12, m22 * m22]]
+
+
+def spd_inverse(s):
+    """S^-1 of a symmetric positive definite matrix through its Cholesky factor (L^-T L^-1).
+
+    Raises numpy.linalg.LinAlgError if S is not positive definite. Up to 3x3 in plain floats."""
+    s = np.asarray(s, dtype=float)
+    n = s.shape[0]
+    if n > 3:
+        inv_lower = np.linalg.solve(np.linalg.cholesky(s), np.eye(n))
+        return inv_lower.T @ inv_lower
+    return np.array(_spd_inverse_small(s.tolist()))
+
+
 def nis(innovation, s):
     """Normalised innovation squared e^T S^-1 e."""
-    lower = np.linalg.cholesky(s)
-    w = np.linalg.solve(lower, innovation)
-    return float(w @ w)
+    s = np.asarray(s, dtype=float)
+    if s.shape[0] > 3:
+        lower = np.linalg.cholesky(s)
+        w = np.linalg.solve(lower, innovation)
+        return float(w @ w)
+    e = np.asarray(innovation, dtype=float).tolist()
+    inv = _spd_inverse_small(s.tolist())
+    return sum(e[i] * sum(inv[i][j] * e[j] for j in range(len(e))) for i in range(len(e)))
 
 
 def update(x, p, innovation, h, r):
     """Joseph-form measurement update; returns (x, P)."""
-    s = innovation_cov(p, h, r)
-    lower = np.linalg.cholesky(s)
+    hp = h @ p
+    s = hp @ h.T + r
     # K = P H^T S^-1 through the Cholesky factor of S.
-    k = np.linalg.solve(lower.T, np.linalg.solve(lower, h @ p)).T
+    if s.shape[0] <= 3:
+        k = hp.T @ spd_inverse(s)
+    else:
+        lower = np.linalg.cholesky(s)
+        k = np.linalg.solve(lower.T, np.linalg.solve(lower, hp)).T
     x = x + k @ innovation
-    u = np.eye(len(x)) - k @ h
+    u = _identity(len(x)) - k @ h
     p = u @ p @ u.T + k @ r @ k.T
     return x, 0.5 * (p + p.T)
 
 
+@functools.lru_cache(maxsize=8)
+def _identity(n):
+    out = np.eye(n)
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=64)
 def chi2_quantile(prob, dof):
     """Chi-square quantile; exact for 1 and 2 degrees of freedom, Wilson-Hilferty above."""
     if dof == 1:

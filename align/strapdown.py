@@ -24,7 +24,119 @@ import math
 
 import numpy as np
 
-from .rotations import cross, quat_cumprod, quat_from_rotvec, quat_multiply, quat_normalize, quat_rotate
+from .rotations import quat_normalize
+
+# The hot loops work on component-major stacks ("columns": a quaternion stack is (4, n), a vector
+# stack (3, n), a matrix stack (9, n) row-major), so that every numpy call streams over n samples.
+# Products of two stacks are one outer product and one small matrix product with a constant
+# coefficient table: two calls instead of the dozen of a component-wise formula. Each output is
+# the same few products with +-1 (or +-2) coefficients, the other table entries being exact zeros.
+
+
+def _table(shape, entries):
+    out = np.zeros(shape)
+    for (row, col), value in entries.items():
+        out[row, col] = value
+    return out
+
+
+# q * r: component c = sum T[c, 4 i + j] q_i r_j (Hamilton product, w first).
+_QMUL = _table((4, 16), {
+    (0, 0): 1, (0, 5): -1, (0, 10): -1, (0, 15): -1,
+    (1, 1): 1, (1, 4): 1, (1, 11): 1, (1, 14): -1,
+    (2, 2): 1, (2, 7): -1, (2, 8): 1, (2, 13): 1,
+    (3, 3): 1, (3, 6): 1, (3, 9): -1, (3, 12): 1,
+})
+# a x b: component c = sum T[c, 3 i + j] a_i b_j.
+_CROSS = _table((3, 9), {(0, 5): 1, (0, 7): -1, (1, 6): 1, (1, 2): -1, (2, 1): 1, (2, 3): -1})
+# C_b^a of a unit q_b_to_a, row-major: I + T @ (q q^T) (the form of rotations.mat_from_quat).
+_QMAT = _table((9, 16), {
+    (0, 10): -2, (0, 15): -2,
+    (1, 6): 2, (1, 3): -2,
+    (2, 7): 2, (2, 2): 2,
+    (3, 6): 2, (3, 3): 2,
+    (4, 5): -2, (4, 15): -2,
+    (5, 11): 2, (5, 1): -2,
+    (6, 7): 2, (6, 2): -2,
+    (7, 11): 2, (7, 1): 2,
+    (8, 5): -2, (8, 10): -2,
+})
+_EYE9 = np.eye(3).reshape(9, 1)
+
+
+def quat_multiply_cols(q, r):
+    """Hamilton products q * r of two quaternion stacks (4, n)."""
+    return _QMUL @ (q[:, None, :] * r[None, :, :]).reshape(16, -1)
+
+
+def cross_cols(a, b):
+    """Cross products a x b of two vector stacks (3, n)."""
+    return _CROSS @ (a[:, None, :] * b[None, :, :]).reshape(9, -1)
+
+
+def mat_from_quat_cols(q):
+    """C_b^a of unit quaternions (4, n) as row-major matrix stacks (9, n)."""
+    return _QMAT @ (q[:, None, :] * q[None, :, :]).reshape(16, -1) + _EYE9
+
+
+def quat_from_rotvec_cols(rv):
+    """rotations.quat_from_rotvec for a stack (3, n) of rotation vectors; returns (4, n)."""
+    a2 = np.einsum("in,in->n", rv, rv)
+    a = np.sqrt(a2)
+    out = np.empty((4, rv.shape[1]))
+    if a.size and a.min() >= 1e-6:
+        half = 0.5 * a
+        np.cos(half, out=out[0])
+        np.multiply(np.sin(half) / a, rv, out=out[1:])
+    else:
+        # sin(a/2)/a by its series where a is tiny, to keep full precision.
+        small = a < 1e-6
+        out[0] = np.where(small, 1.0 - a2 / 8.0, np.cos(0.5 * a))
+        out[1:] = np.where(small, 0.5 - a2 / 48.0, np.sin(0.5 * a) / np.where(small, 1.0, a)) * rv
+    return out
+
+
+def _scan_pair(a, b):
+    """In-place Hillis-Steele scan of quaternions held as complex pairs (see quat_cumprod_cols)."""
+    n = a.shape[0]
+    step = 1
+    while step < n:
+        a0, b0, a1, b1 = a[:-step], b[:-step], a[step:], b[step:]
+        new_a = a0 * a1 - b0 * b1.conj()
+        np.add(a0 * b1, b0 * a1.conj(), out=b1)            # reads only old values
+        a1[...] = new_a
+        step *= 2
+
+
+def quat_cumprod_cols(q):
+    """Running products q_0, q_0 q_1, ..., q_0 ... q_{n-1} of a stack (4, n), renormalised.
+
+    The Hillis-Steele scan of rotations.quat_cumprod (log2(n) vectorised products), with each
+    quaternion w + x i + y j + z k held as the complex pair (a, b) = (w + x i, y + z i), q = a + b j:
+    then q1 q2 = (a1 a2 - b1 conj(b2)) + (a1 b2 + b1 conj(a2)) j, a handful of complex operations
+    per level instead of sixteen real products.
+    """
+    n = q.shape[1]
+    pair = np.empty((2, n), dtype=complex)
+    parts = pair.view(float).reshape(2, n, 2)          # [a | b, sample, real | imag]
+    parts[0, :, 0], parts[0, :, 1], parts[1, :, 0], parts[1, :, 1] = q
+    _scan_pair(pair[0], pair[1])
+    out = parts.transpose(0, 2, 1).reshape(4, n)
+    out /= np.sqrt(np.einsum("in,in->n", out, out))
+    return out
+
+
+def _coning_sculling_table():
+    """(6, 36): [dphi - dtheta; dv_c - dv] from the outer products of the four pairs
+    (dtheta_prev, dtheta), (dtheta, dv), (dtheta_prev, dv), (dtheta, dv_prev), 9 each."""
+    out = np.zeros((6, 36))
+    for pair, rows, scale in ((0, slice(0, 3), 1.0 / 12.0), (1, slice(3, 6), 0.5),
+                              (2, slice(3, 6), 1.0 / 12.0), (3, slice(3, 6), -1.0 / 12.0)):
+        out[rows, 9 * pair:9 * pair + 9] = scale * _CROSS
+    return out
+
+
+_CONING_SCULLING = _coning_sculling_table()
 
 
 class Strapdown:
@@ -48,37 +160,97 @@ class Strapdown:
 
     def rotate_frame(self, q_a_to_c):
         """Re-express the carried attitude in another non-rotating frame c (q_b_to_c = q_ac q_ba)."""
-        self.q = quat_normalize(quat_multiply(q_a_to_c, self.q))
+        self.q = _quat_mul_normalized(np.asarray(q_a_to_c, dtype=float).tolist(), self.q.tolist())
 
     def correct(self, rotvec_a):
         """Apply a small attitude correction given as a rotation vector in frame a."""
-        self.q = quat_normalize(quat_multiply(quat_from_rotvec(rotvec_a), self.q))
-
-    def _previous(self, x, prev):
-        shifted = np.empty_like(x)
-        shifted[1:] = x[:-1]
-        shifted[0] = x[0] if prev is None else prev
-        return shifted
+        self.q = _quat_mul_normalized(_quat_from_rotvec_scalar(*np.asarray(rotvec_a, dtype=float).tolist()),
+                                      self.q.tolist())
 
     def process(self, dtheta_b, dv_b):
         """Integrate a chunk; returns (q_b_to_a at each sample end (n, 4), dv_a (n, 3))."""
-        dtheta_b = np.asarray(dtheta_b, dtype=float)
-        dv_b = np.asarray(dv_b, dtype=float)
-        th_prev = self._previous(dtheta_b, self._prev_dtheta)
-        dv_prev = self._previous(dv_b, self._prev_dv)
+        th = np.asarray(dtheta_b, dtype=float).T
+        dv = np.asarray(dv_b, dtype=float).T
+        q_end, _, dv_a = self.process_cols(th, dv)
+        return q_end.T, dv_a.T
+
+    def process_cols(self, dtheta_b, dv_b):
+        """process() on component-major stacks: dtheta_b, dv_b (3, n).
+
+        Returns (q_end (4, n), mats (9, n + 1): C_b^a row-major at the start of the chunk and at
+        every sample end, dv_a (3, n)).
+        """
+        n = dtheta_b.shape[1]
+        # [previous sample, this chunk] of dtheta (w[0]) and dv (w[1]): without an earlier sample
+        # the first one gets no coning/sculling term (cross products of a sample with itself).
+        w = np.empty((2, 3, n + 1))
+        w[0, :, 1:] = dtheta_b
+        w[1, :, 1:] = dv_b
         if self._prev_dtheta is None:
-            # No earlier sample: the first sample gets no coning/sculling term.
-            th_prev[0] = dtheta_b[0]
-            dv_prev[0] = dv_b[0]
-        dphi = dtheta_b + cross(th_prev, dtheta_b) / 12.0
-        dv_c = dv_b + 0.5 * cross(dtheta_b, dv_b) + (cross(th_prev, dv_b) + cross(dv_prev, dtheta_b)) / 12.0
-        q_end = quat_multiply(self.q, quat_cumprod(quat_from_rotvec(dphi)))
-        q_start = np.vstack([self.q[None, :], q_end[:-1]])
-        dv_a = quat_rotate(q_start, dv_c)
-        self.q = q_end[-1].copy()
-        self._prev_dtheta = dtheta_b[-1].copy()
-        self._prev_dv = dv_b[-1].copy()
-        return q_end, dv_a
+            w[:, :, 0] = w[:, :, 1]
+        else:
+            w[0, :, 0] = self._prev_dtheta
+            w[1, :, 0] = self._prev_dv
+        th_prev, th_now, dv_prev, dv_now = w[0, :, :-1], w[0, :, 1:], w[1, :, :-1], w[1, :, 1:]
+        # coning:   dphi = dtheta + (dtheta_prev x dtheta) / 12
+        # rotation and sculling: dv_c = dv + (dtheta x dv) / 2 + (dtheta_prev x dv + dv_prev x dtheta) / 12
+        left = np.stack([th_prev, th_now, th_prev, th_now])
+        right = np.stack([th_now, dv_now, dv_now, dv_prev])
+        inc = _CONING_SCULLING @ (left[:, :, None, :] * right[:, None, :, :]).reshape(36, n)
+        inc += w[:, :, 1:].reshape(6, n)
+        dphi, dv_c = inc[:3], inc[3:]
+        # quaternions [start, q(dphi_1), ..., q(dphi_n)] as complex pairs, scanned
+        pair = np.empty((2, n + 1), dtype=complex)
+        parts = pair.view(float).reshape(2, n + 1, 2)      # [w + x i | y + z i, sample, re | im]
+        parts[:, 0, :] = self.q.reshape(2, 2)
+        a2 = np.einsum("in,in->n", dphi, dphi)
+        a = np.sqrt(a2)
+        if a.min() >= 1e-6:
+            half = 0.5 * a
+            np.cos(half, out=parts[0, 1:, 0])
+            k = np.sin(half) / a
+        else:
+            # sin(a/2)/a by its series where a is tiny, to keep full precision.
+            small = a < 1e-6
+            parts[0, 1:, 0] = np.where(small, 1.0 - a2 / 8.0, np.cos(0.5 * a))
+            k = np.where(small, 0.5 - a2 / 48.0, np.sin(0.5 * a) / np.where(small, 1.0, a))
+        np.multiply(k, dphi[0], out=parts[0, 1:, 1])
+        np.multiply(k, dphi[1], out=parts[1, 1:, 0])
+        np.multiply(k, dphi[2], out=parts[1, 1:, 1])
+        _scan_pair(pair[0], pair[1])
+        quats = parts.transpose(0, 2, 1).reshape(4, n + 1)
+        quats[:, 1:] /= np.sqrt(np.einsum("in,in->n", quats[:, 1:], quats[:, 1:]))
+        mats = mat_from_quat_cols(quats)
+        # dv^a_k = C(q_{k-1}) dv_c_k
+        dv_a = (mats[:, :-1].reshape(3, 3, n) * dv_c[None, :, :]).sum(axis=1)
+        q_end = quats[:, 1:]
+        self.q = q_end[:, -1].copy()
+        self._prev_dtheta = w[0, :, -1].copy()
+        self._prev_dv = w[1, :, -1].copy()
+        return q_end, mats, dv_a
+
+
+def _quat_mul_normalized(q, r):
+    """q * r (lists w, x, y, z) in plain floats, normalised, as an array."""
+    w1, x1, y1, z1 = q
+    w2, x2, y2, z2 = r
+    w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    return np.array([w / norm, x / norm, y / norm, z / norm])
+
+
+def _quat_from_rotvec_scalar(x, y, z):
+    """rotations.quat_from_rotvec of one rotation vector, in plain floats; a list."""
+    a2 = x * x + y * y + z * z
+    a = math.sqrt(a2)
+    if a < 1e-6:
+        k, w = 0.5 - a2 / 48.0, 1.0 - a2 / 8.0
+    else:
+        k, w = math.sin(0.5 * a) / a, math.cos(0.5 * a)
+    return [w, k * x, k * y, k * z]
 
 
 def propagate_attitude(q, prev_dtheta, dthetas):

@@ -1,0 +1,76 @@
+"""CPU time of the alignment engine on a 10-minute S85 run fed in one-second blocks.
+
+Run:  python3 benchmarks/engine_speed.py [--repeat N] [--seconds S] [--profile]
+
+The simulated data is made first, outside the timing; then the whole run (reference samples and
+IMU blocks through the streaming API, every filter step) is timed with time.process_time, best of
+N (the machine is shared: the best run is the one least disturbed). Prints the CPU seconds and
+the real-time factor (seconds of data per CPU second). --profile prints the cProfile hot spots of
+one more run.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from align.engine import AlignmentEngine  # noqa: E402
+from align.evaluation import EPOCH_NS, _feed_reference, make_config  # noqa: E402
+from align.simulator import Scenario, Simulator  # noqa: E402
+
+
+def make_blocks(sc, seed, seconds):
+    sim = Simulator(sc, seed)
+    blocks = []
+    for b in range(seconds):
+        ref = sim.reference(b, b + 1)
+        imu = sim.imu(b, b + 1)
+        blocks.append((ref, EPOCH_NS + np.rint(imu.t * 1e9).astype(np.int64), imu.dtheta_s, imu.dv_s))
+    return blocks
+
+
+def run(sc, blocks):
+    eng = AlignmentEngine(make_config(sc))
+    for ref, t, th, dv in blocks:
+        _feed_reference(eng, ref, False, 0.0)
+        eng.add_imu_batch(t, th, dv)
+    return eng
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3, help="timed runs, the best is reported (default 3)")
+    ap.add_argument("--seconds", type=int, default=600, help="seconds of data (default 600)")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--profile", action="store_true", help="also print the cProfile hot spots")
+    args = ap.parse_args(argv)
+    sc = Scenario()
+    blocks = make_blocks(sc, args.seed, args.seconds)
+    times = []
+    for _ in range(args.repeat):
+        t0 = time.process_time()
+        eng = run(sc, blocks)
+        times.append(time.process_time() - t0)
+    best = min(times)
+    st = eng.state()
+    print(f"engine: {args.seconds} s of S85 data (seed {args.seed}, 1-s blocks), phase {st.phase}")
+    print(f"cpu_s {best:.3f} (best of {args.repeat}: {' '.join(f'{t:.3f}' for t in times)})")
+    print(f"real_time_factor {args.seconds / best:.0f}x")
+    if args.profile:
+        import cProfile
+        import pstats
+        pr = cProfile.Profile()
+        pr.enable()
+        run(sc, blocks)
+        pr.disable()
+        pstats.Stats(pr).sort_stats("tottime").print_stats(25)
+
+
+if __name__ == "__main__":
+    main()
