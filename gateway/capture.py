@@ -11,6 +11,8 @@ cut loses at most the records of the last `flush_s` (+ one poll period).
 Reading: `read_capture(path)` uses mcap's indexed reader on a complete file and falls back to
 mcap's streaming reader when the summary is missing (a truncated or still-open file); then it
 returns every complete chunk up to the cut and says `truncated=True`.
+`Capture.record_arrays()` gives the same raw records as `records()`, in the same order, as numpy
+arrays (`RawArrays`), ~30x faster: it parses the MCAP records itself (see "Bulk reader" below).
 `read_can_log(path, device, driver)` reads candump `.log`, `.asc` and `.blf` through python-can
 and yields the same `RawRecord`s.
 """
@@ -18,6 +20,7 @@ and yields the same `RawRecord`s.
 from __future__ import annotations
 
 import collections
+import heapq
 import json
 import os
 import re
@@ -25,15 +28,39 @@ import struct
 import threading
 import time
 import tomllib
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, NamedTuple
 
+import numpy as np
 import zstandard
-from mcap.exceptions import EndOfFile, McapError
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import (
+    EndOfFile,
+    McapError,
+    RecordLengthLimitExceeded,
+    UnsupportedCompressionError,
+)
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk, read_magic
 from mcap.writer import CompressionType, Writer
 
 FORMAT_VERSION = "1"
@@ -566,6 +593,14 @@ class Capture:
             yield RawRecord(message.log_time, channel.topic[len("raw/"):],
                             channel.metadata.get("driver", ""), kind, payload)
 
+    def record_arrays(self) -> RawArrays:
+        """The records of `records()`, same order, as arrays; see `RawArrays`. Raises where
+        `records()` would raise, and also (unlike `records()` on a complete file, which does not
+        check chunk CRCs) `CRCValidationError` for a chunk whose CRC does not match."""
+        if self._indexed:
+            return _indexed_arrays(self.path)
+        return _scanned_arrays(self.path)
+
     def json_messages(self, prefix: str = "") -> Iterator[JsonRecord]:
         """Decoded json channels (out/..., truth) whose topic starts with `prefix`."""
         def wanted(channel: Channel) -> bool:
@@ -697,6 +732,643 @@ def _take(record, found: _Found, channels: dict[int, Channel], wanted, collect: 
         channel = channels.get(record.channel_id)
         if channel is not None and wanted(channel):
             found.messages.append((channel, record))
+
+
+# ---------------------------------------------------------------------------------------------
+# Bulk reader: the raw channels as arrays
+# ---------------------------------------------------------------------------------------------
+#
+# `records()` builds an mcap Message object per record and merges them through mcap's heap;
+# `record_arrays()` gets the same records without a Python object per record:
+# 1. The chunks are read as mcap reads them, through the summary's chunk indexes on a complete
+#    file, or, on a truncated one, by a walk of the top-level records that stops where `_scan`
+#    (mcap's StreamReader) stops; they are decompressed (CRC checked) into one buffer.
+# 2. The message offsets inside each chunk come from its message indexes (or, without them,
+#    from a walk over the record headers); they are only candidates. numpy then checks that
+#    they tile the chunk exactly as mcap's `breakup_chunk` reads it: a message record at each
+#    offset, the next offset (or a run of non-message records, parsed by mcap's own record
+#    classes, or the chunk end) right where it ends. A chunk that fails the check is read by
+#    `breakup_chunk` itself, so the result is always what mcap gives.
+# 3. Channel ids map to devices, non-raw channels are dropped, a stable sort on log time gives
+#    the order of `records()` (log time, then file order), and the data are gathered in a few
+#    numpy copies (one per distinct message length).
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel_id, sequence, log/publish time
+_OP_MESSAGE = int(Opcode.MESSAGE)
+_MESSAGE_FIXED = 22  # the part of a message record's length before its data
+_RECORD_HEAD = struct.Struct("<BQ")
+_RECORD_SIZE_LIMIT = 4 * 2**30  # mcap's default record_size_limit
+_INT64_MAX = 2**63 - 1
+# The first 23 bytes of a message record (sequence and publish_time are not needed).
+_HEAD = np.dtype({"names": ["opcode", "length", "channel_id", "log_time"],
+                  "formats": ["u1", "<u8", "<u2", "<u8"], "offsets": [0, 1, 9, 15],
+                  "itemsize": 23})
+_RECORD_READERS = {
+    Opcode.ATTACHMENT: Attachment.read, Opcode.ATTACHMENT_INDEX: AttachmentIndex.read,
+    Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.CHUNK_INDEX: ChunkIndex.read,
+    Opcode.DATA_END: DataEnd.read, Opcode.FOOTER: Footer.read, Opcode.HEADER: Header.read,
+    Opcode.METADATA: Metadata.read, Opcode.METADATA_INDEX: MetadataIndex.read,
+    Opcode.SCHEMA: Schema.read, Opcode.STATISTICS: Statistics.read,
+    Opcode.SUMMARY_OFFSET: SummaryOffset.read,
+}
+
+
+@dataclass
+class RawArrays:
+    """The raw records of a capture, as `Capture.records()` gives them, in arrays.
+
+    Record i: device `devices[device[i]]`, whose channel has driver `drivers[device[i]]` and
+    kind `kinds[device[i]]` ("serial" | "can"); logged at `log_time_ns[i]`; message data
+    `data[end[i - 1]:end[i]]` (from 0 for i = 0): the bytes as read for serial, the
+    `polar.raw.can` bytes as stored for CAN (`pack_can(record.payload)` for every frame whose
+    flags byte has no bits beyond bit 4). One device index per distinct (device, driver, kind),
+    the raw channels in channel order, so a name repeats only in a file whose channel for one
+    device changes. `truncated` as `Capture.truncated`.
+    """
+
+    devices: list[str]
+    drivers: list[str]
+    kinds: list[str]
+    log_time_ns: np.ndarray  # (n,) int64
+    device: np.ndarray  # (n,) int16, index into devices
+    data: bytes
+    end: np.ndarray  # (n,) int64, end offset of each record's data in `data`
+    truncated: bool
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+    def payload(self, i: int) -> bytes:
+        """The message data of record i."""
+        i = range(len(self))[i]
+        return self.data[int(self.end[i - 1]) if i else 0:int(self.end[i])]
+
+
+class _BufReader:
+    """A file over bytes in memory, with BytesIO's reads (short at the end)."""
+
+    def __init__(self, buf, pos: int = 0) -> None:
+        self._buf = memoryview(buf)
+        self.pos = pos
+
+    def read(self, n: int = -1) -> bytes:
+        start = min(self.pos, len(self._buf))
+        stop = len(self._buf) if n is None or n < 0 else min(start + n, len(self._buf))
+        self.pos = stop
+        return bytes(self._buf[start:stop])
+
+
+@dataclass
+class _Segment:
+    """Records to search for messages: a decompressed chunk, or records re-encoded from what
+    mcap parsed (`chunk` None: then `hints` are exact and `events` the channel records)."""
+
+    data: Any  # bytes or a memoryview; None until the chunk is decompressed
+    chunk: Chunk | None
+    hints: list = field(default_factory=list)  # arrays of candidate message offsets
+    walked: bool = False  # hints from a walk over the record headers, not a message index
+    events: list = field(default_factory=list)  # (offset, Channel), re-encoded segments only
+
+
+def _decompress_chunk(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed as mcap's breakup_chunk does it, CRC checked."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        try:
+            import lz4.frame
+        except ImportError:
+            raise UnsupportedCompressionError("lz4") from None
+        data = lz4.frame.decompress(chunk.data)
+    else:
+        data = chunk.data
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
+    return data
+
+
+def _decompress_chunks(chunks, capacity: int) -> tuple[np.ndarray, list, Exception | None]:
+    """The records of each chunk (`_decompress_chunk`), laid end to end in one buffer of about
+    `capacity` bytes: (buffer, views, error): views[k] is chunk k's part, for every chunk
+    before the first that fails to decompress or to match its CRC; error is that failure (None
+    if none fails). The compressed data of each chunk is dropped once used."""
+    try:  # not touched yet: a wrong size in a damaged header costs nothing
+        out = np.empty(capacity, np.uint8)
+    except (MemoryError, ValueError):
+        out = np.empty(0, np.uint8)
+    spans, at, error = [], 0, None
+    for chunk in chunks:
+        try:
+            data = _decompress_chunk(chunk)
+        except Exception as exc:  # noqa: BLE001 - the caller raises it, or cuts the file here
+            error = exc
+            break
+        chunk.data = None
+        size = len(data)
+        if at + size > len(out):
+            grown = np.empty(max(2 * len(out), at + size), np.uint8)
+            grown[:at] = out[:at]
+            out = grown
+        out[at:at + size] = np.frombuffer(data, np.uint8)
+        spans.append((at, size))
+        at += size
+    out = out[:at]
+    whole = memoryview(out)
+    return out, [whole[a:a + n] for a, n in spans], error
+
+
+def _byte_rows(buf: np.ndarray, size: int) -> np.ndarray:
+    """A view of buf with one `size`-byte item per byte offset: item p is buf[p:p + size]."""
+    return np.ndarray(shape=(len(buf) - size + 1,), dtype=np.dtype(f"V{size}"), buffer=buf,
+                      strides=(1,))
+
+
+def _walked_offsets(data: bytes) -> np.ndarray:
+    """Candidate message offsets of a chunk without a message index: a walk over the record
+    headers (checked afterwards like an index)."""
+    offsets, pos, size, unpack = [], 0, len(data), _RECORD_HEAD.unpack_from
+    while pos + 9 <= size:
+        opcode, length = unpack(data, pos)
+        if opcode == _OP_MESSAGE:
+            offsets.append(pos)
+        pos += 9 + length
+    return np.array(offsets, np.uint64)
+
+
+def _encode_message(message: Message) -> bytes:
+    return _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(message.data),
+                              message.channel_id, message.sequence, message.log_time,
+                              message.publish_time) + message.data
+
+
+def _reencoded(records) -> _Segment:
+    """A segment of the messages and channels mcap parsed, exact offsets."""
+    parts, offsets, events, size = [], [], [], 0
+    for record in records:
+        if isinstance(record, Message):
+            part = _encode_message(record)
+            offsets.append(size)
+            parts.append(part)
+            size += len(part)
+        elif isinstance(record, Channel):
+            events.append((size, record))  # for the messages from here on
+    return _Segment(b"".join(parts), None, [np.array(offsets, np.uint64)], events=events)
+
+
+def _demote(segment: _Segment) -> _Segment:
+    """The next, slower and surer, way to read a segment whose candidate offsets failed."""
+    if segment.chunk is None:
+        raise AssertionError("a re-encoded segment failed its own check")
+    if not segment.walked:
+        return _Segment(segment.data, segment.chunk, [_walked_offsets(segment.data)], True)
+    # The records exactly as mcap reads them, from the chunk's decompressed (CRC checked) data.
+    records = bytes(segment.data)
+    plain = Chunk(compression="", data=records, message_start_time=0, message_end_time=0,
+                  uncompressed_crc=0, uncompressed_size=len(records))
+    return _reencoded(breakup_chunk(plain, validate_crc=False))
+
+
+def _parse_gap(data: bytes, start: int, stop: int) -> list | None:
+    """The non-message records of data[start:stop], read as breakup_chunk reads them: their
+    channels as [(offset, Channel)]; None if that is not exactly what the gap holds."""
+    reader = _BufReader(data, start)
+    stream = ReadDataStream(reader)
+    found = []
+    try:
+        while reader.pos < stop:
+            at = reader.pos
+            opcode = stream.read1()
+            length = stream.read8()
+            if opcode == Opcode.CHANNEL:
+                found.append((at, Channel.read(stream)))
+            elif opcode == Opcode.SCHEMA:
+                Schema.read(stream)
+            elif opcode == Opcode.MESSAGE:
+                return None  # a message no candidate offset names
+            else:
+                stream.read(length)
+    except Exception:  # noqa: BLE001 - breakup_chunk, which reads the chunk next, raises
+        return None
+    return found if reader.pos == stop else None
+
+
+class _Located(NamedTuple):
+    """The message records of a list of segments, in file order."""
+
+    buf: np.ndarray  # uint8: the segments' bytes, concatenated
+    pos: np.ndarray  # offset of each message record in buf (int32 below 2 GiB, else int64)
+    length: np.ndarray  # record length (22 + data length), same dtype
+    channel_id: np.ndarray  # intp
+    log_time: np.ndarray  # uint64
+    bases: list[int]  # offset of each segment in buf, and the total
+    events: list[list]  # per segment: its channel records [(offset in buf, Channel)]
+
+
+def _locate(segments: list[_Segment],
+            buf: np.ndarray | None = None) -> tuple[_Located, set[int]]:
+    """Messages of every segment, from the candidate offsets, checked; and the indices of the
+    segments whose candidates do not describe them exactly (then the result is not valid).
+    `buf`: the segments' bytes end to end, if they already are (else they are joined)."""
+    sizes = [len(s.data) for s in segments]
+    bases = [0]
+    for size in sizes:
+        bases.append(bases[-1] + size)
+    total = bases[-1]
+    if buf is None:
+        buf = np.frombuffer(b"".join(s.data for s in segments), np.uint8)
+    bad: set[int] = set()
+    # Candidates are only candidates: a wrong one, or a missing one, fails the check below.
+    offset_t = np.int32 if total < 2**31 - 2**16 else np.int64  # half the memory traffic
+    parts = [hints.astype(offset_t) + offset_t(bases[k])
+             for k, segment in enumerate(segments) for hints in segment.hints if len(hints)]
+    pos = np.concatenate(parts) if parts else np.zeros(0, offset_t)
+    pos.sort(kind="stable")  # a few sorted runs: one per channel and chunk
+    pos = pos[np.searchsorted(pos, 0):np.searchsorted(pos, total)]
+    if len(pos) > 1:
+        repeated = pos[1:] == pos[:-1]
+        if repeated.any():
+            pos = pos[np.concatenate(([True], ~repeated))]
+    n = len(pos)
+    bounds = np.searchsorted(pos, bases).tolist()  # segment k: pos[bounds[k]:bounds[k + 1]]
+    seg_end = np.repeat(np.array(bases[1:], offset_t), np.diff(bounds))
+    if n and total >= _HEAD.itemsize:
+        at = pos if pos[-1] <= total - _HEAD.itemsize else np.minimum(pos, total - _HEAD.itemsize)
+        heads = _byte_rows(buf, _HEAD.itemsize)[at].view(_HEAD)
+        opcode, length = heads["opcode"], heads["length"]
+        log_time = np.ascontiguousarray(heads["log_time"])
+        channel_id = heads["channel_id"].astype(np.intp)
+    else:
+        opcode, length = np.zeros(n, np.uint8), np.zeros(n, np.uint64)
+        log_time, channel_id = np.zeros(n, np.uint64), np.zeros(n, np.intp)
+    room = seg_end - pos - 9  # bytes from the record's body to the end of its segment
+    valid = ((room >= _MESSAGE_FIXED) & (opcode == _OP_MESSAGE) & (length >= _MESSAGE_FIXED)
+             & (length <= room.astype(np.uint64)))
+    if not valid.all():
+        bad.update(np.unique(np.searchsorted(bounds, np.flatnonzero(~valid), side="right")
+                             - 1).tolist())
+    length = length.astype(offset_t)  # valid lengths fit: below the segment's size
+    events: list[list] = [[(bases[k] + p, c) for p, c in s.events] for k, s in
+                          enumerate(segments)]
+    located = _Located(buf, pos, length, channel_id, log_time, bases, events)
+    if bad:
+        return located, bad
+    # Every byte between messages (or before the first, after the last) must belong to
+    # non-message records, read as breakup_chunk reads them.
+    ends = pos + 9 + length
+    gaps = []
+    mismatch = np.flatnonzero(ends[:-1] != pos[1:])
+    for i, k in zip(mismatch.tolist(),
+                    (np.searchsorted(bounds, mismatch, side="right") - 1).tolist()):
+        if i + 1 < bounds[k + 1]:  # the next message is in the same segment
+            if ends[i] > pos[i + 1]:
+                bad.add(k)
+            else:
+                gaps.append((int(ends[i]), int(pos[i + 1]), k))
+    for k in range(len(segments)):
+        first, stop = bounds[k], bounds[k + 1]
+        if first == stop:
+            if sizes[k]:
+                gaps.append((bases[k], bases[k + 1], k))
+            continue
+        if pos[first] > bases[k]:
+            gaps.append((bases[k], int(pos[first]), k))
+        if ends[stop - 1] < bases[k + 1]:
+            gaps.append((int(ends[stop - 1]), bases[k + 1], k))
+    for start, stop, k in sorted(gaps):
+        segment = segments[k]
+        found = None if segment.chunk is None else _parse_gap(segment.data, start - bases[k],
+                                                              stop - bases[k])
+        if found is None:
+            bad.add(k)
+        else:
+            located.events[k].extend((bases[k] + p, c) for p, c in found)
+    return located, bad
+
+
+class _DeviceIndex:
+    """Device indices, one per distinct (device, driver, kind) of the raw channels."""
+
+    def __init__(self) -> None:
+        self._index: dict[tuple[str, str, str], int] = {}
+
+    def of(self, channel: Channel) -> int:
+        if not _is_raw_channel(channel):
+            return -1
+        key = (channel.topic[len("raw/"):], channel.metadata.get("driver", ""),
+               _KIND_BY_ENCODING[channel.message_encoding])
+        return self._index.setdefault(key, len(self._index))
+
+    def lists(self) -> tuple[list[str], list[str], list[str]]:
+        keys = list(self._index)
+        return [k[0] for k in keys], [k[1] for k in keys], [k[2] for k in keys]
+
+
+def _arrays(located: _Located, device: np.ndarray, index: _DeviceIndex, truncated: bool,
+            chunk_starts: list[int] | None = None) -> RawArrays:
+    """Keep the raw messages (device >= 0), order them as records() does, gather the data.
+    `chunk_starts`: the start times the chunk indexes state (complete files: the heap order)."""
+    keep = device >= 0
+    chosen = None if keep.all() else np.flatnonzero(keep)  # records in file order
+    log_time = located.log_time if chosen is None else located.log_time[chosen]
+    if len(log_time) and int(log_time.max()) > _INT64_MAX:
+        raise OverflowError("a log time does not fit in int64")
+    order = None
+    if chunk_starts is not None:
+        kept = located.pos if chosen is None else located.pos[chosen]
+        if _late_chunk_start(kept, log_time, located.bases, chunk_starts):
+            order = _heap_order(kept, log_time, located.bases, chunk_starts)
+    log_time = np.ascontiguousarray(log_time).view(np.int64)  # all below 2**63
+    if order is None and len(log_time) > 1 and not (log_time[1:] >= log_time[:-1]).all():
+        order = np.argsort(log_time, kind="stable")  # equal times keep file order
+    if order is not None:
+        log_time = log_time[order]
+        chosen = order if chosen is None else chosen[order]
+    if chosen is None:
+        starts, sizes = located.pos + 0, located.length + 0
+    else:
+        starts, sizes, device = located.pos[chosen], located.length[chosen], device[chosen]
+    starts += 9 + _MESSAGE_FIXED  # where each message's data starts in buf
+    sizes -= _MESSAGE_FIXED
+    end = np.cumsum(sizes, dtype=np.int64)
+    devices, drivers, kinds = index.lists()
+    _check_can(located.buf, starts, sizes, device, kinds)
+    data = _gather(located.buf, starts, sizes, end)
+    return RawArrays(devices, drivers, kinds, log_time, device.astype(np.int16, copy=False),
+                     data, end, truncated)
+
+
+def _late_chunk_start(pos, log_time, bases: list[int], chunk_starts: list[int]) -> bool:
+    """Whether a chunk index states a start time later than the first raw message of its
+    chunk (segment k = chunk k). Without one, mcap's heap merge is a stable sort by log time;
+    with one it yields that chunk late, out of log-time order."""
+    first = np.searchsorted(pos, bases)
+    filled = np.flatnonzero(first[:-1] < first[1:])
+    if not len(filled):
+        return False
+    earliest = np.minimum.reduceat(log_time, first[filled])
+    return bool((earliest < np.array(chunk_starts, np.uint64)[filled]).any())
+
+
+def _heap_order(pos, log_time, bases: list[int], chunk_starts: list[int]) -> np.ndarray:
+    """The order of SeekingReader.iter_messages(log_time_order=True), replayed: a heap of the
+    chunk indexes keyed (stated start time, chunk offset) and of the messages of the chunks
+    opened so far keyed (log time, chunk offset, position in chunk), as mcap compares them."""
+    first = np.searchsorted(pos, bases).tolist()
+    times = log_time.tolist()
+    heap = [(int(t), k, -1) for k, t in enumerate(chunk_starts)]
+    heapq.heapify(heap)
+    order = []
+    while heap:
+        _, k, i = heapq.heappop(heap)
+        if i < 0:
+            for j in range(first[k], first[k + 1]):
+                heapq.heappush(heap, (times[j], k, j))
+        else:
+            order.append(i)
+    return np.array(order, np.int64)
+
+
+def _check_can(buf: np.ndarray, starts, sizes, device, kinds: list[str]) -> None:
+    """records() parses every CAN message (unpack_can); raise its ValueError at the first bad."""
+    can = np.array([k == "can" for k in kinds] + [False], bool)[device]
+    if not can.any():
+        return
+    where = np.flatnonzero(can)
+    size = sizes[where]
+    at = np.minimum(starts[where], len(buf) - 1)
+    flags = buf[np.minimum(at + 4, len(buf) - 1)]
+    length = buf[np.minimum(at + 5, len(buf) - 1)].astype(np.int64)
+    expected = np.where(flags & FLAG_REMOTE, 0, length)
+    wrong = (size < _CAN_HEADER.size) | (size - _CAN_HEADER.size != expected)
+    if wrong.any():
+        i = int(where[np.argmax(wrong)])
+        payload = buf[starts[i]:starts[i] + sizes[i]].tobytes()
+        unpack_can(payload)  # raises its ValueError
+        raise AssertionError("unpack_can accepted a message the bulk check refused")
+
+
+def _gather(buf: np.ndarray, starts, sizes, end) -> bytes:
+    """buf[starts[i]:starts[i] + sizes[i]] for every i, concatenated."""
+    n = len(sizes)
+    total = int(end[-1]) if n else 0
+    if total == 0:
+        return b""
+    out = np.empty(total, np.uint8)
+    dest = end - sizes
+    biggest = int(sizes.max())
+    key = sizes.astype(np.uint8 if biggest < 2**8 else np.uint16) if biggest < 2**16 else sizes
+    order = np.argsort(key, kind="stable")  # a radix sort for small sizes
+    ordered = sizes[order]
+    cuts = (np.flatnonzero(ordered[1:] != ordered[:-1]) + 1).tolist()
+    few = []
+    for lo, hi in zip([0] + cuts, cuts + [n]):
+        size = int(ordered[lo])
+        if size == 0:
+            continue
+        members = order[lo:hi]
+        if hi - lo < 16:
+            few.append(members)
+            continue
+        # One `size`-byte item per byte offset on both sides: one copy per message.
+        _byte_rows(out, size)[dest[members]] = _byte_rows(buf, size)[starts[members]]
+    if few:
+        members = np.concatenate(few)
+        out_view, buf_view = memoryview(out), memoryview(buf)
+        for d, s, size in zip(dest[members].tolist(), starts[members].tolist(),
+                              sizes[members].tolist()):
+            out_view[d:d + size] = buf_view[s:s + size]
+    return out.tobytes()
+
+
+def _read_message_index(f, offset: int) -> np.ndarray:
+    """Candidate message offsets from the message index record at `offset` (empty if none)."""
+    f.seek(offset)
+    head = f.read(15)
+    if len(head) < 15 or head[0] != Opcode.MESSAGE_INDEX:
+        return np.zeros(0, np.uint64)
+    size = struct.unpack_from("<I", head, 11)[0] // 16 * 16
+    entries = f.read(size)
+    return np.frombuffer(entries, "<u8", count=len(entries) // 16 * 2)[1::2]
+
+
+def _indexed_arrays(path: Path) -> RawArrays:
+    """record_arrays() of a complete file: the chunks _indexed_messages reads."""
+    with open(path, "rb") as f:
+        summary = SeekingReader(f).get_summary()
+        if summary is None or not summary.chunk_indexes:
+            return _scanned_arrays(path)  # the file changed since read_capture
+        channels = summary.channels
+        index = _DeviceIndex()
+        for channel in channels.values():
+            index.of(channel)
+        topics = {c.topic for c in channels.values() if _is_raw_channel(c)}
+        # The chunks SeekingReader.iter_messages(topics) reads (mcap's _chunks_matching_topics)
+        # in file order, which is its order among equal log times.
+        wanted = [ci for ci in summary.chunk_indexes if topics and (
+            not ci.message_index_offsets
+            or any(channels[cid].topic in topics for cid in ci.message_index_offsets))]
+        wanted.sort(key=lambda ci: ci.chunk_start_offset)
+        chunks, hints = [], []
+
+        def read_chunks():
+            for ci in wanted:
+                f.seek(ci.chunk_start_offset + 1 + 8)
+                chunk = Chunk.read(ReadDataStream(f))
+                hints.append([_read_message_index(f, offset)
+                              for offset in ci.message_index_offsets.values()])
+                chunks.append(chunk)
+                yield chunk
+
+        buf, views, error = _decompress_chunks(read_chunks(),
+                                               sum(ci.uncompressed_size for ci in wanted))
+    if error is not None:
+        raise error
+    segments = [_Segment(view, chunk, hint) if hint else
+                _Segment(view, chunk, [_walked_offsets(view)], True)
+                for view, chunk, hint in zip(views, chunks, hints)]
+    while True:
+        located, bad = _locate(segments, buf)
+        if not bad:
+            break
+        for k in bad:
+            segments[k] = _demote(segments[k])  # raises what SeekingReader would raise
+        if any(s.chunk is None for s in segments):
+            buf = None  # no longer the segments end to end
+    size = max([int(located.channel_id.max()) if len(located.pos) else 0, *channels]) + 1
+    table = np.full(size, -1, np.int16)
+    unknown = np.ones(size, bool)
+    for cid, channel in channels.items():
+        table[cid] = index.of(channel)
+        unknown[cid] = False
+    if unknown[located.channel_id].any():
+        cid = int(located.channel_id[np.argmax(unknown[located.channel_id])])
+        raise McapError(f"no channel record found with id {cid}")
+    return _arrays(located, table[located.channel_id], index, truncated=False,
+                   chunk_starts=[ci.message_start_time for ci in wanted])
+
+
+def _stream_items(buf: bytes) -> tuple[list, Any]:
+    """The top-level records of a file in memory as `_scan` reads them (mcap's StreamReader
+    through _WholeReads, CRCs checked), stopping where it stops: [("channel", Channel) or
+    ("segment", _Segment)], and how it ended: None at the footer and closing magic, "damaged"
+    at a record _scan treats as the cut, or the exception it would raise."""
+    reader = _BufReader(buf)
+    stream = ReadDataStream(_WholeReads(reader))
+    items: list = []
+    last_chunk = None
+    try:
+        read_magic(stream)
+        while True:
+            before = stream.count
+            opcode = stream.read1()
+            length = stream.read8()
+            if length > _RECORD_SIZE_LIMIT:
+                raise RecordLengthLimitExceeded(opcode, length, _RECORD_SIZE_LIMIT)
+            count = stream.count
+            if opcode == Opcode.MESSAGE_INDEX:  # as MessageIndex.read, without its tuples
+                stream.read2()
+                size = stream.read4()
+                record = np.frombuffer(stream.read(-(-size // 16) * 16), "<u8")[1::2]
+            elif opcode == Opcode.MESSAGE:
+                record = Message.read(stream, length)
+            elif opcode in _RECORD_READERS:
+                record = _RECORD_READERS[opcode](stream)
+                if isinstance(record, Chunk):  # its data as a view of buf, not a copy
+                    record.data = memoryview(buf)[reader.pos - len(record.data):reader.pos]
+            else:
+                stream.read(length)
+                record = None
+            if isinstance(record, DataEnd) and record.data_section_crc != 0:
+                crc = zlib.crc32(memoryview(buf)[:before])
+                if crc != record.data_section_crc:
+                    raise CRCValidationError(expected=record.data_section_crc, actual=crc,
+                                             record=record)
+            padding = length - (stream.count - count)
+            if padding > 0:
+                stream.read(padding)
+            if isinstance(record, Chunk):  # decompressed afterwards, cut there if it fails
+                last_chunk = _Segment(None, record)
+                items.append(("segment", last_chunk))
+            elif isinstance(record, np.ndarray):
+                if last_chunk is not None:
+                    last_chunk.hints.append(record)
+            elif isinstance(record, Channel):
+                items.append(("channel", record))
+            elif isinstance(record, Message):
+                items.append(("segment", _reencoded([record])))
+            elif isinstance(record, Footer):
+                read_magic(stream)
+                return items, None
+    except _DAMAGED_TAIL:
+        return items, "damaged"
+    except Exception as exc:  # noqa: BLE001 - raised later, unless a damaged chunk comes first
+        return items, exc
+
+
+def _scanned_arrays(path: Path) -> RawArrays:
+    """record_arrays() of a file without a summary (truncated, still open): what _scan takes."""
+    with open(path, "rb") as f:
+        buf = f.read()
+    if not MCAP_MAGIC.startswith(buf[:len(MCAP_MAGIC)].rstrip(b"\0")):
+        raise ValueError(f"{path} is not an MCAP file")
+    items, ending = _stream_items(buf)
+    del buf
+    at = [i for i, item in enumerate(items) if item[0] == "segment" and item[1].chunk is not None]
+    records, views, error = _decompress_chunks(
+        [items[i][1].chunk for i in at], sum(items[i][1].chunk.uncompressed_size for i in at))
+    for i, view in zip(at, views):
+        segment = items[i][1]
+        segment.data = view
+        if not segment.hints:  # no message index after it (cut there)
+            segment.hints, segment.walked = [_walked_offsets(view)], True
+    if error is not None:  # _scan stops (or raises) at this chunk
+        del items[at[len(views)]:]
+        ending = "damaged" if isinstance(error, _DAMAGED_TAIL) else error
+    while True:
+        where = [i for i, item in enumerate(items) if item[0] == "segment"]
+        segments = [items[i][1] for i in where]
+        end_to_end = all(s.chunk is not None for s in segments)
+        located, bad = _locate(segments, records if end_to_end else None)
+        if not bad:
+            break
+        for k in sorted(bad):
+            try:
+                items[where[k]] = ("segment", _demote(items[where[k]][1]))
+            except Exception as exc:  # noqa: BLE001 - _scan stops (or raises) at this chunk
+                del items[where[k]:]
+                ending = "damaged" if isinstance(exc, _DAMAGED_TAIL) else exc
+                break
+    if isinstance(ending, Exception):
+        raise ending
+    # Channel records in file order, each applying to the messages after it (as _take does).
+    events, k = [], 0
+    for item in items:
+        if item[0] == "channel":
+            events.append((located.bases[k], item[1]))
+        else:
+            events.extend(located.events[k])
+            k += 1
+    final: dict[int, Channel] = {}
+    for _, channel in events:
+        final[channel.id] = channel
+    index = _DeviceIndex()
+    for channel in final.values():
+        index.of(channel)
+    pos, channel_id = located.pos, located.channel_id
+    size = max([int(channel_id.max()) if len(pos) else 0] + [c.id for _, c in events]) + 1
+    table = np.full(size, -1, np.int16)
+    device = np.full(len(pos), -1, np.int16)
+    done = 0
+    for at, channel in events:
+        upto = int(np.searchsorted(pos, at, side="left"))
+        if upto > done:
+            device[done:upto] = table[channel_id[done:upto]]
+            done = upto
+        table[channel.id] = index.of(channel)
+    device[done:] = table[channel_id[done:]]
+    return _arrays(located, device, index, truncated=ending is not None)
 
 
 # ---------------------------------------------------------------------------------------------
