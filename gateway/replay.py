@@ -92,7 +92,9 @@ def _speed(text: str) -> float | None:
 
 
 def _records(path: Path, cfg_path: str | None):
-    """(config, record iterator) of a capture or a python-can log."""
+    """(config, record iterator, truncated(), array pieces) of a capture or a python-can log;
+    the pieces (gateway.capture.RawArrays, one per file, read when taken) are what the block
+    replay reads instead of the iterator."""
     from gateway import capture
     if path.suffix.lower() in capture.CAN_LOG_SUFFIXES:
         if not cfg_path:
@@ -101,7 +103,8 @@ def _records(path: Path, cfg_path: str | None):
         can_devs = [d for d in cfg.devices.values() if d.transport == "can"]
         if len(can_devs) != 1:
             raise ConfigError("--config: a CAN log replay needs exactly one CAN device")
-        return cfg, capture.read_can_log(path, can_devs[0].name, can_devs[0].driver), lambda: False
+        records = capture.read_can_log(path, can_devs[0].name, can_devs[0].driver)
+        return cfg, records, lambda: False, (arrays_from_records(records, capture.pack_can) for _ in [0])
     # a rotated recording (run.mcap -> run.0000.mcap, run.0001.mcap, ...) replays as one stream
     pieces = [path] if path.exists() else capture.rotated_paths(path)
     if not pieces:
@@ -120,7 +123,7 @@ def _records(path: Path, cfg_path: str | None):
         raise ConfigError(f"{path}: the capture holds no configuration; give --config")
     records = (rec for cap in caps for rec in cap.records())
     # truncation is known once the records have been read (the streaming fallback finds the cut)
-    return cfg, records, lambda: any(cap.truncated for cap in caps)
+    return cfg, records, lambda: any(cap.truncated for cap in caps), (cap.record_arrays() for cap in caps)
 
 
 def replay(path: str, cfg_path: str | None = None, speed: float | None = None, out=None,
@@ -133,7 +136,7 @@ def replay(path: str, cfg_path: str | None = None, speed: float | None = None, o
 
     from gateway import capture
     from gateway.pipeline import Pipeline, build_parsers, make_engine
-    cfg, records, truncated = _records(Path(path), cfg_path)
+    cfg, records, truncated, arrays = _records(Path(path), cfg_path)
     if prefix:
         cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, prefix=prefix.strip("/")))
     parsers, engine = build_parsers(cfg), make_engine(cfg)
@@ -146,8 +149,8 @@ def replay(path: str, cfg_path: str | None = None, speed: float | None = None, o
         sink = JsonlSink(cfg.zenoh.prefix, out, zio)
         pipe = Pipeline(cfg, sink, engine, parsers, replay_clock=lambda: data_time["s"])
         if speed is None and not paced_only and BlockReplay.usable(pipe):
-            n, lateness = BlockReplay(pipe, sink).run(arrays_from_records(records, capture.pack_can),
-                                                      data_time), []
+            blocks = BlockReplay(pipe, sink)
+            n, lateness = sum(blocks.run(piece, data_time) for piece in arrays), []
         else:
             n, lateness = _play(pipe, records, data_time, speed, capture.pack_can)
         for runner in pipe.devices.values():

@@ -25,30 +25,16 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
+from gateway.capture import RawArrays
 from gateway.pipeline import SCHEMA_IMU, imu_payload
 from gateway.sdnotify import sd_notify
 
 
-@dataclass
-class RawArrays:
-    """The raw records of a capture as arrays (gateway.capture.Capture.record_arrays)."""
-
-    devices: list
-    drivers: list
-    kinds: list
-    log_time_ns: np.ndarray
-    device: np.ndarray
-    data: bytes
-    end: np.ndarray
-    truncated: bool = False
-
-
 def arrays_from_records(records, pack_can) -> RawArrays:
-    """RawArrays of any record iterator (python-can logs, or a capture without record_arrays)."""
+    """gateway.capture.RawArrays of any record iterator (a python-can log)."""
     names: dict[str, int] = {}
     drivers, kinds, times, devs, chunks = [], [], [], [], []
     for rec in records:
@@ -61,7 +47,7 @@ def arrays_from_records(records, pack_can) -> RawArrays:
         chunks.append(rec.payload if rec.kind == "serial" else pack_can(rec.payload))
     ends = np.cumsum([len(c) for c in chunks], dtype=np.int64) if chunks else np.zeros(0, np.int64)
     return RawArrays(list(names), drivers, kinds, np.array(times, dtype=np.int64),
-                     np.array(devs, dtype=np.int16), b"".join(chunks), ends)
+                     np.array(devs, dtype=np.int16), b"".join(chunks), ends, False)
 
 
 class _Queue:
@@ -118,6 +104,8 @@ class BlockReplay:
         self.queue = _Queue(sink)
         self.health_period = 1.0 / pipe.cfg.publish.health_rate_hz
         self._last_dict = (None, None)          # (the last state written, its payload)
+        self._last_shell = None                 # the last state taken
+        self.next_health: float | None = None   # data time of the next health publication
 
     @staticmethod
     def usable(pipe) -> bool:
@@ -127,24 +115,29 @@ class BlockReplay:
     # ---------------------------------------------------------------- the run
     def run(self, arr: RawArrays, data_time: dict) -> int:
         """Replay every record of ``arr`` whose device is configured; returns their number.
-        The caller ends the replay as the paced one does (flush, last state, health)."""
+        Call again with the next piece of a rotated capture (it continues the stream); the
+        caller ends the replay as the paced one does (flush, last state, health)."""
         pipe = self.pipe
+        # one index per device name (a capture may list a device twice if its channel changed)
+        first = {}
+        remap = np.array([first.setdefault(name, i) for i, name in enumerate(arr.devices)] + [0])
         self.runners = [pipe.devices.get(name) for name in arr.devices]
         used = np.array([r is not None for r in self.runners] + [False], bool)
         keep = np.flatnonzero(used[arr.device]) if len(arr.device) else np.zeros(0, np.int64)
         if len(keep) == 0:
             return 0
         starts = np.concatenate([[0], arr.end[:-1]])
-        self.log_ns, self.dev = arr.log_time_ns[keep], arr.device[keep]
+        self.log_ns, self.dev = arr.log_time_ns[keep], remap[arr.device[keep]]
         self.t_s = self.log_ns / 1e9
         self.start, self.end, self.data = starts[keep].tolist(), arr.end[keep].tolist(), arr.data
         self.data_time = data_time
         self._prepare_bulk()
-        pipe._started_mono = float(self.t_s[0])          # uptime on the data timeline
+        if self.next_health is None:                     # the first record of the replay
+            pipe._started_mono = float(self.t_s[0])      # uptime on the data timeline
+            self.next_health = float(self.t_s[0]) + self.health_period
         w = self.worker
         self._last_state_s, self._last_state_imu = w._last_state, w._last_state_imu_ns
         self._newest, self._restarts, self._phase = w._newest_imu_ns, w._restarts, w._phase
-        self._last_shell = None
         saved_zio, pipe.zio = pipe.zio, self.queue
         try:
             a = 0
@@ -164,13 +157,13 @@ class BlockReplay:
 
     def _health_marks(self):
         """The records after which the paced replay publishes health (data time >= next)."""
-        t_s, next_health, i = self.t_s, float(self.t_s[0]) + self.health_period, 0
+        t_s, i = self.t_s, 0
         while True:
-            j = max(i, int(np.searchsorted(t_s, next_health, side="left")))
+            j = max(i, int(np.searchsorted(t_s, self.next_health, side="left")))
             if j >= len(t_s):
                 return
             yield j
-            next_health += self.health_period
+            self.next_health += self.health_period
             i = j + 1
 
     def _hand_back(self) -> None:

@@ -190,3 +190,20 @@ coarse_s = 12
     lines = _assert_equivalent(*_both(path))
     flagged = [x["payload"] for x in lines if x["key"].endswith("/sensors/imu") and x["payload"]["flags"]]
     assert len(flagged) == len(range(0, len(imu.t), 97)) and not any(p["valid"] for p in flagged)
+
+
+def test_rotated_pieces_replay_as_one_stream_in_blocks(tmp_path):
+    """Each piece is read as arrays and fed in turn; the blocks continue across pieces."""
+    src = tmp_path / "src.mcap"
+    simulate(str(src), duration_s=30.0, seed=10, coarse_s=12.0, fine_s=60.0)
+    cap = capture.read_capture(src)
+    base = tmp_path / "run.mcap"
+    with capture.CaptureWriter(base, config_toml=cap.config_toml, rotate_bytes=40_000,
+                               chunk_bytes=16 * 1024) as w:
+        for rec in cap.records():
+            w.add_serial(rec.device, rec.driver, rec.payload, rec.log_time_ns)
+    pieces = capture.rotated_paths(base)
+    assert len(pieces) >= 3
+    ref, ours = _both(base)
+    _assert_equivalent(ref, ours)
+    assert ours[0]["records"] == sum(1 for _ in cap.records())
