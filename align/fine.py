@@ -50,6 +50,10 @@ DEG = np.pi / 180.0
 DPH = DEG / 3600.0
 UG = 1e-6 * earth.G0
 MOTIONS = ("auto", "reference", "sway", "zero")
+# rot_z(-a) = cos(a) diag(1, 1, 0) + sin(a) [[0, 1, 0], [-1, 0, 0], [0, 0, 0]] + diag(0, 0, 1), side by side
+_SPLIT_BASIS = np.array([[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
+                         [0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                         [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
 # (row, col) of the skew entries written by FineAligner._predict, in its value order:
 # -skew(w_in) at (PHI, PHI), skew(f_n) at (DV, PHI), -skew(2 w_ie + w_en) at (DV, DV).
 _SKEW_ENTRIES = [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1),
@@ -189,11 +193,8 @@ class FineAligner:
     def _mat_in_split(self):
         """C_i^n(t) = cos(w t) A + sin(w t) B + D (rot_z(-w t) split): returns the stacks
         [A; B; D] (9, 3) and [A | B | D] (3, 9)."""
-        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self.mat_ne.tolist()
-        a = [[m00, m01, 0.0], [m10, m11, 0.0], [m20, m21, 0.0]]
-        b = [[-m01, m00, 0.0], [-m11, m10, 0.0], [-m21, m20, 0.0]]
-        d = [[0.0, 0.0, m02], [0.0, 0.0, m12], [0.0, 0.0, m22]]
-        return np.array(a + b + d), np.array([a[i] + b[i] + d[i] for i in range(3)])
+        split_h = self.mat_ne @ _SPLIT_BASIS              # entries are +-C_e^n entries or 0
+        return split_h.reshape(3, 3, 3).transpose(1, 0, 2).reshape(9, 3), split_h
 
     # ----- one filter step -------------------------------------------------------------------
     def step(self, t, dt, dtheta_b, dv_b, refs: list[RefSample]):
@@ -363,8 +364,7 @@ class FineAligner:
                 if not np.any(sel):
                     continue
                 e, w = e_all[sel, :nrows], w_all[sel]
-            p = self.p
-            y_cov = self._y_sel @ p @ self._y_sel.T               # cov of (phi - psi, tau)
+            y_cov = self._y_sel @ self.p @ self._y_sel.T          # cov of (phi - psi, tau)
             wr = w[:, :nrows]
             uw = y_cov[3, :nrows][None, :, None] * wr[:, None, :]
             s = (y_cov[:nrows, :nrows] + self._r_one[:nrows, :nrows]) - uw - uw.transpose(0, 2, 1) \
@@ -432,8 +432,10 @@ class FineAligner:
     def _feedback(self):
         """Apply the estimated errors to the nominal state and reset the error state."""
         x = self.x
-        mat_ni = self.mat_in(self.t).T
-        self.strap.correct(mat_ni @ x[PHI])
+        # C_n^i phi = rot_z(-w t)^T C_e^n^T phi
+        v0, v1, v2 = (x[PHI] @ self.mat_ne).tolist()
+        c, s = math.cos(earth.RATE * self.t), math.sin(earth.RATE * self.t)
+        self.strap.correct([c * v0 - s * v1, s * v0 + c * v1, v2])
         self.v_n = self.v_n - x[DV]
         self.p_n = self.p_n - x[DP]
         self.bias_gyro = self.bias_gyro + x[EPS]
@@ -464,3 +466,4 @@ def _skew_scalar(v):
     """rotations.skew of one 3-vector, in plain floats."""
     x, y, z = v.tolist()
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+

@@ -26,16 +26,25 @@ import numpy as np
 _TAYLOR = np.array([1.0 / math.factorial(k) for k in range(16)]).reshape(4, 4)
 
 
+def _norm_inf(m):
+    return float(np.abs(m).sum(axis=1).max())
+
+
 def expm(a):
     """Matrix exponential by scaling and squaring of a degree-15 Taylor series.
 
     The series is evaluated in Paterson-Stockmeyer form, sum_j (X^4)^j B_j with B_j a
-    combination of I, X, X^2, X^3: six matrix products instead of fifteen. The scaling brings the
-    1-norm to at most 1/4, where the truncation error (1/4)^16 / 16! is far below rounding.
+    combination of I, X, X^2, X^3: six matrix products instead of fourteen. The scaling is chosen
+    as in Al-Mohy and Higham (SIAM J. Matrix Anal. Appl. 31(3), 2009) from
+    alpha = max(||X^4||^(1/4), ||X^5||^(1/5)), which bounds ||X^k||^(1/k) for every k >= 12:
+    X / 2^s has alpha <= 1/4, so the truncation error (1/4)^16 / 16! is far below rounding, as with
+    the plain 1-norm rule, but a strongly non-normal X (the van Loan block of a chain of
+    integrators, ||X^4||^(1/4) << ||X||) needs far fewer squarings. The powers are formed once, at
+    the 1-norm scaling, and rescaled exactly (by powers of two).
     """
     a = np.asarray(a, dtype=float)
     n = a.shape[0]
-    norm = float(np.abs(a).sum(axis=1).max()) if a.size else 0.0
+    norm = _norm_inf(a) if a.size else 0.0
     squarings = int(math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
     powers = np.empty((4, n, n))
     powers[0] = _identity(n)
@@ -43,6 +52,15 @@ def expm(a):
     np.matmul(powers[1], powers[1], out=powers[2])
     np.matmul(powers[2], powers[1], out=powers[3])
     x4 = powers[2] @ powers[2]
+    if squarings:
+        alpha = max(_norm_inf(x4) ** 0.25, _norm_inf(x4 @ powers[1]) ** 0.2)
+        # fewest squarings s with alpha * 2^(squarings - s) <= 1/4
+        fewer = squarings if alpha == 0.0 else min(squarings, int(math.floor(math.log2(0.25 / alpha))))
+        if fewer > 0:
+            squarings -= fewer
+            for k in (1, 2, 3):
+                powers[k] *= 2.0 ** (k * fewer)
+            x4 *= 2.0 ** (4 * fewer)
     b = (_TAYLOR @ powers.reshape(4, n * n)).reshape(4, n, n)
     result = b[3]
     for j in (2, 1, 0):
@@ -166,6 +184,10 @@ def nis(innovation, s):
         return float(w @ w)
     e = np.asarray(innovation, dtype=float).tolist()
     inv = _spd_inverse_small(s.tolist())
+    if len(e) == 3:
+        (a, b, c), (_, d, f), (_, _, g) = inv
+        x, y, z = e
+        return a * x * x + d * y * y + g * z * z + 2.0 * (b * x * y + c * x * z + f * y * z)
     return sum(e[i] * sum(inv[i][j] * e[j] for j in range(len(e))) for i in range(len(e)))
 
 

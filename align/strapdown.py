@@ -40,13 +40,6 @@ def _table(shape, entries):
     return out
 
 
-# q * r: component c = sum T[c, 4 i + j] q_i r_j (Hamilton product, w first).
-_QMUL = _table((4, 16), {
-    (0, 0): 1, (0, 5): -1, (0, 10): -1, (0, 15): -1,
-    (1, 1): 1, (1, 4): 1, (1, 11): 1, (1, 14): -1,
-    (2, 2): 1, (2, 7): -1, (2, 8): 1, (2, 13): 1,
-    (3, 3): 1, (3, 6): 1, (3, 9): -1, (3, 12): 1,
-})
 # a x b: component c = sum T[c, 3 i + j] a_i b_j.
 _CROSS = _table((3, 9), {(0, 5): 1, (0, 7): -1, (1, 6): 1, (1, 2): -1, (2, 1): 1, (2, 3): -1})
 # C_b^a of a unit q_b_to_a, row-major: I + T @ (q q^T) (the form of rotations.mat_from_quat).
@@ -64,36 +57,9 @@ _QMAT = _table((9, 16), {
 _EYE9 = np.eye(3).reshape(9, 1)
 
 
-def quat_multiply_cols(q, r):
-    """Hamilton products q * r of two quaternion stacks (4, n)."""
-    return _QMUL @ (q[:, None, :] * r[None, :, :]).reshape(16, -1)
-
-
-def cross_cols(a, b):
-    """Cross products a x b of two vector stacks (3, n)."""
-    return _CROSS @ (a[:, None, :] * b[None, :, :]).reshape(9, -1)
-
-
 def mat_from_quat_cols(q):
     """C_b^a of unit quaternions (4, n) as row-major matrix stacks (9, n)."""
     return _QMAT @ (q[:, None, :] * q[None, :, :]).reshape(16, -1) + _EYE9
-
-
-def quat_from_rotvec_cols(rv):
-    """rotations.quat_from_rotvec for a stack (3, n) of rotation vectors; returns (4, n)."""
-    a2 = np.einsum("in,in->n", rv, rv)
-    a = np.sqrt(a2)
-    out = np.empty((4, rv.shape[1]))
-    if a.size and a.min() >= 1e-6:
-        half = 0.5 * a
-        np.cos(half, out=out[0])
-        np.multiply(np.sin(half) / a, rv, out=out[1:])
-    else:
-        # sin(a/2)/a by its series where a is tiny, to keep full precision.
-        small = a < 1e-6
-        out[0] = np.where(small, 1.0 - a2 / 8.0, np.cos(0.5 * a))
-        out[1:] = np.where(small, 0.5 - a2 / 48.0, np.sin(0.5 * a) / np.where(small, 1.0, a)) * rv
-    return out
 
 
 def _scan_pair(a, b):
@@ -128,10 +94,10 @@ def quat_cumprod_cols(q):
 
 def _coning_sculling_table():
     """(6, 36): [dphi - dtheta; dv_c - dv] from the outer products of the four pairs
-    (dtheta_prev, dtheta), (dtheta, dv), (dtheta_prev, dv), (dtheta, dv_prev), 9 each."""
+    (dtheta_prev, dtheta), (dtheta_prev, dv), (dtheta, dv), (dtheta, dv_prev), 9 each."""
     out = np.zeros((6, 36))
-    for pair, rows, scale in ((0, slice(0, 3), 1.0 / 12.0), (1, slice(3, 6), 0.5),
-                              (2, slice(3, 6), 1.0 / 12.0), (3, slice(3, 6), -1.0 / 12.0)):
+    for pair, rows, scale in ((0, slice(0, 3), 1.0 / 12.0), (1, slice(3, 6), 1.0 / 12.0),
+                              (2, slice(3, 6), 0.5), (3, slice(3, 6), -1.0 / 12.0)):
         out[rows, 9 * pair:9 * pair + 9] = scale * _CROSS
     return out
 
@@ -141,6 +107,8 @@ _CONING_SCULLING = _coning_sculling_table()
 
 class Strapdown:
     """Attitude q_b_to_a and per-sample velocity increments in frame a."""
+
+    CHUNK = 4096
 
     def __init__(self, q_b_to_a=(1.0, 0.0, 0.0, 0.0)):
         self.q = quat_normalize(np.asarray(q_b_to_a, dtype=float))
@@ -178,26 +146,39 @@ class Strapdown:
         """process() on component-major stacks: dtheta_b, dv_b (3, n).
 
         Returns (q_end (4, n), mats (9, n + 1): C_b^a row-major at the start of the chunk and at
-        every sample end, dv_a (3, n)).
+        every sample end, dv_a (3, n)). A long chunk is integrated in pieces of CHUNK samples,
+        whose temporaries stay in cache (the result does not depend on the chunking).
         """
         n = dtheta_b.shape[1]
-        # [previous sample, this chunk] of dtheta (w[0]) and dv (w[1]): without an earlier sample
-        # the first one gets no coning/sculling term (cross products of a sample with itself).
-        w = np.empty((2, 3, n + 1))
-        w[0, :, 1:] = dtheta_b
-        w[1, :, 1:] = dv_b
+        if n <= self.CHUNK:
+            return self._process_piece(dtheta_b, dv_b)
+        q_end, mats, dv_a = [], [], []
+        for a in range(0, n, self.CHUNK):
+            q, m, d = self._process_piece(dtheta_b[:, a:a + self.CHUNK], dv_b[:, a:a + self.CHUNK])
+            q_end.append(q)
+            mats.append(m if a == 0 else m[:, 1:])
+            dv_a.append(d)
+        return np.concatenate(q_end, axis=1), np.concatenate(mats, axis=1), np.concatenate(dv_a, axis=1)
+
+    def _process_piece(self, dtheta_b, dv_b):
+        n = dtheta_b.shape[1]
+        # x = [dtheta_prev, dtheta, dv_prev, dv] per sample: without an earlier sample the first
+        # one gets no coning/sculling term (the cross products of a sample with itself vanish).
+        x = np.empty((4, 3, n))
+        x[1] = dtheta_b
+        x[3] = dv_b
+        x[0, :, 1:] = dtheta_b[:, :-1]
+        x[2, :, 1:] = dv_b[:, :-1]
         if self._prev_dtheta is None:
-            w[:, :, 0] = w[:, :, 1]
+            x[0::2, :, 0] = x[1::2, :, 0]
         else:
-            w[0, :, 0] = self._prev_dtheta
-            w[1, :, 0] = self._prev_dv
-        th_prev, th_now, dv_prev, dv_now = w[0, :, :-1], w[0, :, 1:], w[1, :, :-1], w[1, :, 1:]
+            x[0, :, 0] = self._prev_dtheta
+            x[2, :, 0] = self._prev_dv
         # coning:   dphi = dtheta + (dtheta_prev x dtheta) / 12
         # rotation and sculling: dv_c = dv + (dtheta x dv) / 2 + (dtheta_prev x dv + dv_prev x dtheta) / 12
-        left = np.stack([th_prev, th_now, th_prev, th_now])
-        right = np.stack([th_now, dv_now, dv_now, dv_prev])
+        left, right = x[[0, 0, 1, 1]], x[[1, 3, 3, 2]]
         inc = _CONING_SCULLING @ (left[:, :, None, :] * right[:, None, :, :]).reshape(36, n)
-        inc += w[:, :, 1:].reshape(6, n)
+        inc += x[1::2].reshape(6, n)
         dphi, dv_c = inc[:3], inc[3:]
         # quaternions [start, q(dphi_1), ..., q(dphi_n)] as complex pairs, scanned
         pair = np.empty((2, n + 1), dtype=complex)
@@ -219,14 +200,14 @@ class Strapdown:
         np.multiply(k, dphi[2], out=parts[1, 1:, 1])
         _scan_pair(pair[0], pair[1])
         quats = parts.transpose(0, 2, 1).reshape(4, n + 1)
-        quats[:, 1:] /= np.sqrt(np.einsum("in,in->n", quats[:, 1:], quats[:, 1:]))
+        quats /= np.sqrt(np.einsum("in,in->n", quats, quats))
         mats = mat_from_quat_cols(quats)
         # dv^a_k = C(q_{k-1}) dv_c_k
         dv_a = (mats[:, :-1].reshape(3, 3, n) * dv_c[None, :, :]).sum(axis=1)
         q_end = quats[:, 1:]
         self.q = q_end[:, -1].copy()
-        self._prev_dtheta = w[0, :, -1].copy()
-        self._prev_dv = w[1, :, -1].copy()
+        self._prev_dtheta = x[1, :, -1].copy()
+        self._prev_dv = x[3, :, -1].copy()
         return q_end, mats, dv_a
 
 

@@ -6,11 +6,13 @@ The simulated data is made first, outside the timing; then the whole run (refere
 IMU blocks through the streaming API, every filter step) is timed with time.process_time, best of
 N (the machine is shared: the best run is the one least disturbed). Prints the CPU seconds and
 the real-time factor (seconds of data per CPU second). --profile prints the cProfile hot spots of
-one more run.
+one more run. --digest FILE writes the run's final state (attitude, sigma, biases, covariance,
+counters) as JSON, to compare two trees' results.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -49,6 +51,7 @@ def main(argv=None):
     ap.add_argument("--seconds", type=int, default=600, help="seconds of data (default 600)")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--profile", action="store_true", help="also print the cProfile hot spots")
+    ap.add_argument("--digest", metavar="FILE", help="write the final state as JSON")
     args = ap.parse_args(argv)
     sc = Scenario()
     blocks = make_blocks(sc, args.seed, args.seconds)
@@ -62,6 +65,12 @@ def main(argv=None):
     print(f"engine: {args.seconds} s of S85 data (seed {args.seed}, 1-s blocks), phase {st.phase}")
     print(f"cpu_s {best:.3f} (best of {args.repeat}: {' '.join(f'{t:.3f}' for t in times)})")
     print(f"real_time_factor {args.seconds / best:.0f}x")
+    if args.digest:
+        d = st.to_dict()
+        d["P"] = eng.fine.p.tolist() if eng.fine is not None else None
+        d["fine_counters"] = dict(eng.fine.counters) if eng.fine is not None else None
+        d["counters"] = dict(eng.counters)
+        Path(args.digest).write_text(json.dumps(d, indent=1))
     if args.profile:
         import cProfile
         import pstats

@@ -24,21 +24,10 @@ def _random_quats(rng, n):
 
 
 # ----- strapdown helpers ---------------------------------------------------------------------
-def test_column_products_match_the_rotation_helpers():
+def test_column_matrices_match_the_rotation_helper():
     rng = np.random.default_rng(1)
-    q, r = _random_quats(rng, 50), _random_quats(rng, 50)
-    a, b = rng.standard_normal((50, 3)), rng.standard_normal((50, 3))
-    np.testing.assert_allclose(sd.quat_multiply_cols(q.T, r.T).T, rot.quat_multiply(q, r), atol=1e-15)
-    np.testing.assert_allclose(sd.cross_cols(a.T, b.T).T, rot.cross(a, b), atol=1e-15)
+    q = _random_quats(rng, 50)
     np.testing.assert_allclose(sd.mat_from_quat_cols(q.T).T.reshape(-1, 3, 3), rot.mat_from_quat(q), atol=1e-15)
-
-
-@pytest.mark.parametrize("scale", [1e-9, 1e-7, 1e-3, 1.0])
-def test_rotvec_columns_match_including_the_small_angle_series(scale):
-    rng = np.random.default_rng(2)
-    rv = rng.standard_normal((40, 3)) * scale
-    rv[::7] *= 1e-4                                # mix tiny and ordinary angles
-    np.testing.assert_allclose(sd.quat_from_rotvec_cols(rv.T).T, rot.quat_from_rotvec(rv), rtol=1e-15, atol=1e-18)
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 17, 401])
@@ -73,16 +62,33 @@ def _process_reference(strap, dtheta_b, dv_b):
     return q_end, dv_a
 
 
-def test_strapdown_chunks_match_the_reference_formulation():
+@pytest.mark.parametrize("rate_scale", [1.0, 1e-3])
+def test_strapdown_chunks_match_the_reference_formulation(rate_scale):
+    """Simulated rocking, and (rate_scale 1e-3) increments mostly below 1e-6 rad, where the
+    rotation vector takes its series form."""
     imu = Simulator(Scenario(), 4).imu(0.0, 6.0)
+    dtheta = imu.dtheta_s * rate_scale
     new, old = sd.Strapdown(), sd.Strapdown()
     for a, b in ((0, 1), (1, 400), (400, 401), (401, 1200)):
-        q1, dv1 = new.process(imu.dtheta_s[a:b], imu.dv_s[a:b])
-        q0, dv0 = _process_reference(old, imu.dtheta_s[a:b], imu.dv_s[a:b])
+        q1, dv1 = new.process(dtheta[a:b], imu.dv_s[a:b])
+        q0, dv0 = _process_reference(old, dtheta[a:b], imu.dv_s[a:b])
         np.testing.assert_allclose(q1, q0, atol=1e-14)
         np.testing.assert_allclose(dv1, dv0, atol=1e-16)
     np.testing.assert_allclose(new.q, old.q, atol=1e-14)
     np.testing.assert_array_equal(new.last_dtheta, old.last_dtheta)
+
+
+def test_long_chunks_are_integrated_in_pieces_with_the_same_result():
+    imu = Simulator(Scenario(), 6).imu(0.0, 5.0)
+    whole, pieces = sd.Strapdown(), sd.Strapdown()
+    whole.CHUNK, pieces.CHUNK = 10**9, 64
+    q1, m1, dv1 = whole.process_cols(imu.dtheta_s.T.copy(), imu.dv_s.T.copy())
+    q2, m2, dv2 = pieces.process_cols(imu.dtheta_s.T.copy(), imu.dv_s.T.copy())
+    assert m2.shape == (9, len(imu.t) + 1) and q2.shape == (4, len(imu.t))
+    np.testing.assert_allclose(q2, q1, atol=1e-14)
+    np.testing.assert_allclose(m2, m1, atol=1e-14)
+    np.testing.assert_allclose(dv2, dv1, atol=1e-16)
+    np.testing.assert_allclose(pieces.q, whole.q, atol=1e-14)
 
 
 def test_process_cols_matrices_are_those_of_the_attitudes():
@@ -139,6 +145,14 @@ def test_expm_is_as_accurate_as_the_term_by_term_series(norm):
     assert err_new <= 4.0 * err_old + 1e-15
 
 
+def test_expm_of_a_nilpotent_chain_needs_no_squaring_to_be_exact():
+    """A chain of integrators with a large norm: exp(N) = I + N + N^2/2 + N^3/6 exactly."""
+    n = np.zeros((4, 4))
+    n[0, 1], n[1, 2], n[2, 3] = 300.0, -50.0, 7.0
+    exact = np.eye(4) + n + n @ n / 2.0 + n @ n @ n / 6.0
+    np.testing.assert_allclose(kalman.expm(n), exact, rtol=1e-15, atol=1e-12)
+
+
 def test_expm_of_the_fine_filter_block():
     """The van Loan block of the fine filter's dynamics (gravity coupling dominates the norm)."""
     rng = np.random.default_rng(3)
@@ -151,7 +165,10 @@ def test_expm_of_the_fine_filter_block():
     q = np.diag(rng.uniform(1e-14, 1e-10, 15))
     block = np.zeros((30, 30))
     block[:15, :15], block[:15, 15:], block[15:, 15:] = -f * 2.0, q * 2.0, f.T * 2.0
-    np.testing.assert_allclose(kalman.expm(block), _expm_longdouble(block), rtol=0, atol=1e-13)
+    ref = _expm_longdouble(block)
+    err_new = np.max(np.abs(kalman.expm(block) - ref)) / np.max(np.abs(ref))
+    err_old = np.max(np.abs(kalman.expm_taylor(block) - ref)) / np.max(np.abs(ref))
+    assert err_new < 2e-15 and err_new <= err_old
 
 
 def test_spd_inverse_and_nis_of_small_matrices():
