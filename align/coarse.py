@@ -27,6 +27,7 @@ aligni0.m, i0fvp.m.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,6 +86,26 @@ def _project_out(t, vectors, order):
     basis = np.vander(tau, order + 1, increasing=True)
     coef, *_ = np.linalg.lstsq(basis, vectors, rcond=None)
     return vectors - basis @ coef
+
+
+@functools.lru_cache(maxsize=8)
+def _inverse_periods(shortest_s, longest_s):
+    out = 1.0 / np.linspace(shortest_s, longest_s, 161)
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _unit_levers(form):
+    """max |residual| of the nuisance fit of the level and heading signal shapes (t^2, t^3 with
+    a line removed, position form; t, t^2 with a constant removed, velocity form) over a unit
+    span, 64 points."""
+    tau = np.linspace(0.0, 1.0, 64)
+    if form == "position":
+        shapes, order = np.column_stack([tau**2, tau**3]), 1
+    else:
+        shapes, order = np.column_stack([tau, tau**2]), 0
+    return tuple(float(x) for x in np.max(np.abs(_project_out(tau, shapes, order)), axis=0))
 
 
 def smooth(vectors, lengths):
@@ -192,21 +213,19 @@ class CoarseAligner:
         """
         t = max(self._t, 1e-3)
         lengths_s = np.array(self.smoothing_lengths(t), dtype=float) * self.decimation_s
-        freq = 1.0 / np.linspace(periods_s[0], periods_s[1], 161)
-        gain = np.ones_like(freq)
-        for length in lengths_s:
-            gain *= np.abs(np.sinc(freq * length))
+        freq = _inverse_periods(*periods_s)
+        gain = np.abs(np.sinc(np.multiply.outer(lengths_s, freq))).prod(axis=0)
         g = earth.gravity(self.lat, self.alt)
         g_h = g * abs(np.cos(self.lat)) * earth.RATE
-        # What the nuisance fit leaves of each signal's shape over the span is its lever arm.
-        tt = np.linspace(0.0, t, 64)[:, None]
+        # What the nuisance fit leaves of each signal's shape over the span is its lever arm; the
+        # shapes are powers of t, so it is t^k times that of the shape over a unit span.
+        unit = _unit_levers(self.form)
         if self.form == "position":
             residual = sway_amplitude_m * gain.max()
-            shapes, order = np.hstack([g * tt**2 / 2.0, g_h * tt**3 / 6.0]), 1
+            lever = (g * t**2 / 2.0 * unit[0], g_h * t**3 / 6.0 * unit[1])
         else:
             residual = sway_speed_mps * gain.max()
-            shapes, order = np.hstack([g * tt, g_h * tt**2 / 2.0]), 0
-        lever = np.max(np.abs(_project_out(tt[:, 0], shapes, order)), axis=0)
+            lever = (g * t * unit[0], g_h * t**2 / 2.0 * unit[1])
         return float(min(residual / lever[0], np.pi)), float(min(residual / lever[1], np.pi))
 
     def solve(self, form=None) -> CoarseResult:

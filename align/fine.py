@@ -40,7 +40,7 @@ import numpy as np
 
 from . import earth, kalman
 from .navframes import NavFrame
-from .rotations import mat_from_quat, rot_z, skew
+from .rotations import mat_from_quat, rot_z
 from .strapdown import _CROSS, Strapdown, _quat_from_rotvec_scalar
 
 N_STATES = 22

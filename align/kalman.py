@@ -21,7 +21,6 @@ from statistics import NormalDist
 
 import numpy as np
 
-
 # Taylor coefficients 1/k!, k = 0..15, grouped for the Paterson-Stockmeyer evaluation below.
 _TAYLOR = np.array([1.0 / math.factorial(k) for k in range(16)]).reshape(4, 4)
 

@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from align import earth, kalman, rotations as rot
+from align import earth, kalman
+from align import rotations as rot
 from align import strapdown as sd
 from align.coarse import _project_out
 from align.fine import N_STATES, PHI, PSI, TAU, FineAligner, FineConfig, RefSample
@@ -220,6 +221,37 @@ def test_nuisance_projection_matches_least_squares(order):
     basis = np.vander(t / t[-1], order + 1, increasing=True)
     coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
     np.testing.assert_allclose(_project_out(t, y, order), y - basis @ coef, rtol=0, atol=1e-9 * np.abs(y).max())
+
+
+def _sway_sigma_reference(aligner, amp, speed, periods_s=(4.0, 20.0)):
+    """CoarseAligner.sway_sigma as first written: the lever arms fitted at the span itself."""
+    t = max(aligner.elapsed, 1e-3)
+    lengths_s = np.array(aligner.smoothing_lengths(t), dtype=float) * aligner.decimation_s
+    freq = 1.0 / np.linspace(periods_s[0], periods_s[1], 161)
+    gain = np.ones_like(freq)
+    for length in lengths_s:
+        gain *= np.abs(np.sinc(freq * length))
+    g = earth.gravity(aligner.lat, aligner.alt)
+    g_h = g * abs(np.cos(aligner.lat)) * earth.RATE
+    tt = np.linspace(0.0, t, 64)[:, None]
+    if aligner.form == "position":
+        residual, shapes, order = amp * gain.max(), np.hstack([g * tt**2 / 2.0, g_h * tt**3 / 6.0]), 1
+    else:
+        residual, shapes, order = speed * gain.max(), np.hstack([g * tt, g_h * tt**2 / 2.0]), 0
+    basis = np.vander(tt[:, 0] / tt[-1, 0], order + 1, increasing=True)
+    coef, *_ = np.linalg.lstsq(basis, shapes, rcond=None)
+    lever = np.max(np.abs(shapes - basis @ coef), axis=0)
+    return min(residual / lever[0], np.pi), min(residual / lever[1], np.pi)
+
+
+@pytest.mark.parametrize("form", ["position", "velocity"])
+def test_sway_sigma_with_unit_levers_matches_the_direct_fit(form):
+    from align.coarse import CoarseAligner
+    for span in (0.01, 3.0, 10.0, 57.3, 120.0, 400.0):
+        aligner = CoarseAligner(math.radians(85.0), math.radians(10.0), form=form)
+        aligner.add(np.full(10, span / 10), np.zeros((10, 3)))
+        got = aligner.sway_sigma(0.5, 0.3)
+        np.testing.assert_allclose(got, _sway_sigma_reference(aligner, 0.5, 0.3), rtol=1e-12)
 
 
 # ----- fine filter -----------------------------------------------------------------------------
