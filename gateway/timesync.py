@@ -63,6 +63,11 @@ class ClockModel:
         self._anchored = False
         self._fitted = False
         self._skew = 0.0
+        # update_batch keeps its sliding hull of the completed segments between calls; any
+        # change of the segments outside it (new, dropped, re-anchored) bumps the version
+        self._seg_version = 0
+        self._hull = None
+        self._hull_version = -1
         self._last_out_ns: int | None = None
         self._last_residual_s: float | None = None
         self._jitter_s: float | None = None     # running mean of delay above the envelope
@@ -75,6 +80,7 @@ class ClockModel:
         self._h_last = host_ns
         self._offset = 0.0            # s: model delay at u = 0 (relative to h0)
         self._segments: deque[_Segment] = deque()
+        self._seg_version += 1        # update_batch's cached hull is of the old segments
         self._pending_since_ns: int | None = None   # first arrival of a suspected positive jump
         self._pending_low = 0
         self._anchored = True
@@ -107,6 +113,7 @@ class ClockModel:
         keep = max(4, int(self.window_s / self.segment_s) + 1)
         while len(segs) > keep:
             segs.popleft()
+        self._seg_version += 1
         self._fit()
 
     def _predict_s(self, u: float) -> float:
@@ -331,7 +338,8 @@ class ClockModel:
         seeds = [0.0] * nb
         keep = max(4, int(self.window_s / self.segment_s) + 1)
         mp = self._min_points
-        hull = None
+        hull = self._hull if self._hull_version == self._seg_version else None
+        self._hull = None                 # mutated below: valid again only at the commit
         for b in range(nb):
             if b == 0 and not new_first:
                 last.n += len_l[0]
@@ -380,7 +388,7 @@ class ClockModel:
         # (x - y is -0.0 only for x = -0.0), nor the fit's s.d - skew * s.u
         bad = ~(np.abs(res) <= self.jump_s)
         if bad.any():
-            segs.clear()
+            segs.clear()                  # (the hull, mutated, was dropped above)
             segs.extend(seg_list)
             if last is not None:
                 last.u, last.d, last.n = last_state
@@ -416,6 +424,8 @@ class ClockModel:
         self._offset = float(off_a[-1])
         self._pending_low = 0
         self._pending_since_ns = None
+        if hull is not None:
+            self._hull, self._hull_version = hull, self._seg_version
         return m
 
     def stats(self) -> dict:
