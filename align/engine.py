@@ -135,6 +135,7 @@ class AlignmentEngine:
         self._last_imu_ns = None
         self._last_ref_ns = None
         self._refs: deque[RefSample] = deque()
+        self._last_state_phase = None            # add_block: the phase of the last state
         self._recent_refs: deque[RefSample] = deque(maxlen=64)
         self._start(None)
 
@@ -276,7 +277,7 @@ class AlignmentEngine:
         while t[-1] > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
             self._process_step()
 
-    def add_block(self, t_ns, dtheta_s, dv_s, events=()) -> list[tuple[AlignState, int]]:
+    def add_block(self, t_ns, dtheta_s, dv_s, events=(), attitude: str = "all") -> list[tuple[AlignState, int]]:
         """IMU samples with reference samples, restarts and state requests between them.
 
         events: (k, item) in stream order, k = how many of the block's IMU samples come before
@@ -289,7 +290,9 @@ class AlignmentEngine:
         and its states get their attitude later, all those of one filter interval together
         (_resolve_marks: one vectorised propagation): the last ``unresolved_states`` of the
         states returned so far are completed at the next filter step or by resolve_states().
-        Their attitude equals state()'s to rounding (~1e-13 deg).
+        Their attitude equals state()'s to rounding (~1e-13 deg). With attitude="phase changes"
+        only the states whose phase differs from the state before get one (a result is such a
+        state): for a caller that publishes the states nowhere, the rest is wasted work.
         """
         t_ns = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         th = np.asarray(dtheta_s, dtype=float).reshape(len(t_ns), 3)
@@ -311,7 +314,9 @@ class AlignmentEngine:
             else:
                 st = self._state_shell(self._last_imu_ns)
                 self._fill_step_fields(st)
-                self._marks.append((self._pending_count, st))
+                if attitude == "all" or st.phase != self._last_state_phase:
+                    self._marks.append((self._pending_count, st))
+                self._last_state_phase = st.phase
                 states.append((st, self.counters["restarts"]))
         if done < len(t_ns):
             self._append_clean(t[done:], dt[done:], th[done:], dv[done:], t_ns[-1])
@@ -321,6 +326,12 @@ class AlignmentEngine:
     def unresolved_states(self) -> int:
         """How many of the states add_block returned still wait for their attitude."""
         return len(self._marks)
+
+    @property
+    def first_unresolved(self) -> AlignState | None:
+        """The oldest state add_block returned that still waits for its attitude (the ones
+        after it may be complete: with attitude="phase changes" most never wait)."""
+        return self._marks[0][1] if self._marks else None
 
     def resolve_states(self) -> None:
         """Complete the states add_block returned (their attitude) now."""
@@ -357,6 +368,7 @@ class AlignmentEngine:
                 self.restart()
             else:
                 states.append((self.state(), self.counters["restarts"]))
+                self._last_state_phase = states[-1][0].phase
         if done < len(t_ns):
             self.add_imu_batch(t_ns[done:], th[done:], dv[done:])
         return states

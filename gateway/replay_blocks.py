@@ -59,7 +59,6 @@ class _Queue:
         self.sink = sink
         self.counters = sink.counters           # health reports these: the same dict
         self.items: deque = deque()             # (kind, payload or AlignState, device, schema, text)
-        self.states_written = 0
 
     def sample(self, device: str, payload: dict | None, schema: str, text: str | None = None) -> None:
         self.items.append(("sensors", payload, device, schema, text))
@@ -78,16 +77,14 @@ class _Queue:
         self.counters[kind] += 1
         self.items.append((kind, st, None, None, None))
 
-    def write_ready(self, complete: int, as_dict) -> None:
-        """Write the queued lines up to the first state not yet complete (the first
-        ``complete`` states are)."""
+    def write_ready(self, waiting, as_dict) -> None:
+        """Write the queued lines up to the state ``waiting`` (the first without its attitude
+        yet; None: all)."""
         items, sink = self.items, self.sink
         while items:
             kind, payload, device, schema, text = items[0]
-            if kind == "state":
-                if self.states_written >= complete:
-                    break
-                self.states_written += 1
+            if kind == "state" and payload is waiting:
+                break
             items.popleft()
             if kind in ("state", "result"):
                 payload = as_dict(kind, payload)
@@ -285,7 +282,11 @@ class BlockReplay:
         w.counters["imu_fed"] += len(imu_t)
         w.counters["ref_fed"] += sum(1 for _k, _r, item in ev if item[0] == "ref")
         w.counters["restarts_requested"] += sum(1 for _k, _r, item in ev if item[0] == "restart")
-        pairs = self.engine.add_block(imu_t, imu_th, imu_dv, [(k, item) for k, _r, item in ev])
+        # nothing reads the states without --output or --zenoh: their attitude only where a
+        # result may be (a phase change); the summary's last state is computed in full
+        attitude = "all" if self.sink.wants_payloads else "phase changes"
+        pairs = self.engine.add_block(imu_t, imu_th, imu_dv, [(k, item) for k, _r, item in ev],
+                                      attitude)
         self._publish(ev, pairs)
 
     def _other_devices(self, a: int, b: int) -> list:
@@ -399,8 +400,7 @@ class BlockReplay:
         self._phase = st.phase
 
     def _write_ready(self) -> None:
-        self.queue.write_ready(self.queue.counters["state"] - self.engine.unresolved_states,
-                               self._as_dict)
+        self.queue.write_ready(self.engine.first_unresolved, self._as_dict)
 
     def _as_dict(self, kind: str, st) -> dict:
         """A state's payload, made once (a result repeats the state just before it)."""

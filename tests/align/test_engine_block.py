@@ -146,3 +146,30 @@ def test_a_failed_alignment_gives_the_same_states():
     _, _, ref, ours = _both(t, th, dv, _with_states(events, len(t)), cfg=cfg, lat=90.0)
     assert ref[-1][0]["phase"] == "failed"
     _assert_same(ours, ref)
+
+
+def test_phase_change_attitudes_only_where_the_phase_changes():
+    t, th, dv, events = _stream(90.0)
+    ev = _with_states(events, len(t))
+    ref_eng, lazy = AlignmentEngine(make_config(S85, **CFG)), AlignmentEngine(make_config(S85, **CFG))
+    ref = _one_by_one(ref_eng, t, th, dv, ev)
+    got, pos = [], 0
+    for a in range(0, len(t), 200):
+        b = min(a + 200, len(t))
+        mine = []
+        while pos < len(ev) and (ev[pos][0] < b or (b == len(t) and ev[pos][0] <= b)):
+            mine.append((ev[pos][0] - a, ev[pos][1]))
+            pos += 1
+        got += lazy.add_block(t[a:b], th[a:b], dv[a:b], mine, attitude="phase changes")
+    lazy.resolve_states()
+    assert lazy.counters == ref_eng.counters and len(got) == len(ref)
+    previous = None
+    for (st, _), (want, _) in zip(got, ref):
+        d = st.to_dict()
+        assert d["phase"] == want["phase"] and d["sigma_deg"] == want["sigma_deg"]
+        if d["phase"] != previous and want["roll_deg"] is not None:
+            _assert_same([(d, 0)], [(want, 0)])       # the aligned state (a result) in full
+        elif previous is not None and d["phase"] == previous:
+            assert d["roll_deg"] is None
+        previous = d["phase"]
+    assert any(st.phase == "aligned" and st.roll_deg is not None for st, _ in got)
