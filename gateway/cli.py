@@ -227,7 +227,19 @@ def build_parser() -> _Parser:
     s.add_argument("--accel-bias-ug", type=float, metavar="UG", help="accelerometer bias per axis (default 100)")
     s.add_argument("--drop-prob", type=float, default=0.0, metavar="P", help="IMU datagrams lost on the link")
     s.add_argument("--garbage-prob", type=float, default=0.0, metavar="P",
-                   help="random bytes before an IMU datagram")
+                   help="random bytes before an IMU datagram (CAN: a frame with the unused ID 0x7F0)")
+    s.add_argument("--imu", choices=("stim300", "kvh1750", "imu-can"), default="stim300",
+                   help="IMU format: STIM300 0x93 or KVH 1750 on a 921600 baud serial line, or the "
+                        "SINS DBC increments over CAN (500 kbit/s; default stim300)")
+    s.add_argument("--can-fd", action="store_true",
+                   help="with --imu imu-can: one 64-byte CAN FD frame per sample (sins_fd.dbc) "
+                        "instead of four classic frames")
+    s.add_argument("--imu-rate-hz", type=float, metavar="HZ",
+                   help="IMU sample rate (default 200; at most what the link carries)")
+    s.add_argument("--reference", choices=("octans-nmea", "octans-stdbin", "none"),
+                   default="octans-nmea",
+                   help="attitude reference: OCTANS NMEA, iXblue StdBin V3 (both 115200 baud, "
+                        "10 Hz), or none (SINS-only alignment; default octans-nmea)")
     s.set_defaults(func=_simulate_entry)
 
     s = sub.add_parser("record", help="capture only (no engine): every device's bytes to MCAP")
@@ -284,6 +296,9 @@ def _simulate_entry(args) -> int:
         raise UsageError("polar-gateway simulate: --sea-state must be >= 0, --drop-prob and "
                          "--garbage-prob within [0, 1)")
     from gateway import simulate
+    problem = simulate.option_error(args.imu, args.reference, args.imu_rate_hz, args.can_fd)
+    if problem:
+        raise UsageError(f"polar-gateway simulate: {problem}")
     return simulate.main(args)
 
 
