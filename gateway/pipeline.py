@@ -215,6 +215,10 @@ class DeviceRunner:
         zio = self.pipeline.zio
         if zio is None:
             return
+        if getattr(zio, "counts_only", False):     # a replay nobody listens to: count only
+            zio.counters["sensors"] += 1
+            self.counters["published"] += 1
+            return
         if self.dev.role == "imu":
             zio.publish_sample(self.dev.name, imu_payload(self.dev.name, s, t_ns), SCHEMA_IMU)
         else:

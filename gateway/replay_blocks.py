@@ -402,8 +402,12 @@ class BlockReplay:
     def _write_ready(self) -> None:
         self.queue.write_ready(self.engine.first_unresolved, self._as_dict)
 
-    def _as_dict(self, kind: str, st) -> dict:
-        """A state's payload, made once (a result repeats the state just before it)."""
+    def _as_dict(self, kind: str, st) -> dict | None:
+        """A state's payload, made once (a result repeats the state just before it); none for
+        a state nobody reads (no --output, no --zenoh: the summary's last state is made at
+        the end)."""
+        if kind == "state" and not self.sink.wants_payloads:
+            return None
         if self._last_dict[0] is st:
             d = self._last_dict[1]
         else:
@@ -432,10 +436,12 @@ class BlockReplay:
 
 class _RecordingProxy:
     """The sink as the per-read runners see it in a block: their sample publications are
-    counted now and kept with their record, to go out in record order."""
+    counted now and kept with their record, to go out in record order (or only counted when
+    nothing reads them: ``counts_only``, DeviceRunner then makes no payload)."""
 
     def __init__(self, queue: _Queue, pending: list, keep: bool):
         self.counters, self.pending, self.keep, self.record = queue.counters, pending, keep, 0
+        self.counts_only = not keep
 
     def publish_sample(self, device: str, payload: dict, schema: str) -> None:
         self.counters["sensors"] += 1
