@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import random
+import time
 
 import numpy as np
 
@@ -410,8 +411,11 @@ def simulate(out: str, lat_deg: float = 85.0, lon_deg: float = 10.0, duration_s:
     text = config_toml(lat_deg, lon_deg, coarse_s, fine_s, ref_latency_s, imu, reference,
                        sc.imu_rate_hz, dev.latency_s, can_fd)
     n_samples, n_ref, last_imu_arrival = 0, 0, -1.0
-    with CaptureWriter(out, text) as w:
+    # chunks closed by size only (no wall-clock flush: the file is the same bytes for a seed)
+    with CaptureWriter(out, text, flush_s=float("inf")) as w:
         for t0 in np.arange(0.0, duration_s, 1.0):
+            while w.stats()["queued"] > 20_000:     # wait for the writer: it must drop nothing
+                time.sleep(0.002)
             imu_data = sim.imu(t0, t0 + 1.0)
             n_samples += len(imu_data.t)
             items = dev.items(imu_data, rng)
@@ -435,6 +439,8 @@ def simulate(out: str, lat_deg: float = 85.0, lon_deg: float = 10.0, duration_s:
                     n_ref += 1
             truth = sim.truth(t0 + 1.0)
             w.add_truth(T0_NS + round((t0 + 1.0) * 1e9), truth["q_b_to_e"][0].tolist(), lat_deg, lon_deg)
+    if w.stats()["dropped"] or w.failure is not None:
+        raise RuntimeError(f"{out}: the capture writer lost records ({w.stats()}, {w.failure})")
     summary = {"out": out, "imu_datagrams": dev.records, "reference_cycles": n_ref,
                "duration_s": duration_s, "t0_ns": T0_NS,
                "faults": None if faults is None else dict(faults.counts),

@@ -278,3 +278,14 @@ def test_can_bus_timing_crc_and_stuffing():
     full = np.hstack([head, _bits(_crc15(head), 15)])
     assert t[0] == pytest.approx((111 + reference_stuffing(full[0])) / 500e3)
     assert 111 / 500e3 <= t[1] < t[0]                    # 0x55 data: alternating bits, few stuff bits
+
+
+def test_the_same_seed_gives_the_same_file_bytes(tmp_path):
+    """Chunks close by size only, never on the writer's wall-clock timer."""
+    from gateway.simulate import simulate
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for path in (a, b):
+        simulate(str(path), duration_s=20.0, seed=12, drop_prob=0.01)
+    assert a.read_bytes() == b.read_bytes() and a.stat().st_size > 100_000
+    simulate(str(b), duration_s=20.0, seed=13, drop_prob=0.01)
+    assert a.read_bytes() != b.read_bytes()
