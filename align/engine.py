@@ -112,6 +112,18 @@ def _finite(x):
     return all(math.isfinite(v) for v in x)
 
 
+def _good_reference(roll_deg, pitch_deg, heading_true_deg, speed) -> bool:
+    """Angles present, finite and in range; speeds (when sent) three finite values."""
+    try:
+        if not (abs(roll_deg) <= 180.0 and abs(pitch_deg) <= 90.0):    # NaN fails too
+            return False
+        if heading_true_deg is not None and not -360.0 <= heading_true_deg <= 720.0:
+            return False
+    except TypeError:                                              # None or not a number
+        return False
+    return speed is None or (len(speed) == 3 and _finite(speed))
+
+
 class AlignmentEngine:
     """Feed IMU and reference samples in time order; read ``state()`` at any time."""
 
@@ -125,6 +137,7 @@ class AlignmentEngine:
         self.sigma = float(earth.grid_angle(self.lat, self.lon))
         self.mat_bs = mat_from_euler_deg(cfg.imu_mounting_deg)          # C_s^b
         self.mat_b_ref = mat_from_euler_deg(cfg.ref_mounting_deg)       # C_dev^b
+        self._ref_mounted = not np.array_equal(self.mat_b_ref, np.eye(3))
         self.dt_nominal = 1.0 / cfg.imu_rate_hz
         self._max_nominal_ns = int(1.5 * self.dt_nominal * 1e9)
         self._max_dtheta = cfg.max_rate_dps * DEG * self.dt_nominal
@@ -381,11 +394,7 @@ class AlignmentEngine:
         """An attitude-reference sample valid at t_ns (latency removed), our signs."""
         self.counters["ref_samples"] += 1
         t_ns = int(t_ns)
-        angles = [roll_deg, pitch_deg] + ([] if heading_true_deg is None else [heading_true_deg])
-        if any(a is None for a in (roll_deg, pitch_deg)) or not _finite(angles) \
-                or abs(roll_deg) > 180.0 or abs(pitch_deg) > 90.0 \
-                or (heading_true_deg is not None and not -360.0 <= heading_true_deg <= 720.0) \
-                or (speed_vessel_mps is not None and (len(speed_vessel_mps) != 3 or not _finite(speed_vessel_mps))):
+        if not _good_reference(roll_deg, pitch_deg, heading_true_deg, speed_vessel_mps):
             self.counters["ref_rejected"] += 1
             return
         if self._last_ref_ns is not None and t_ns <= self._last_ref_ns:
@@ -398,9 +407,10 @@ class AlignmentEngine:
         if t <= self._processed_s:
             self.counters["ref_late"] += 1
             return
-        mat_dev = _mat_from_euler_scalar(roll_deg * DEG, pitch_deg * DEG, (heading_true_deg or 0.0) * DEG)
-        self._refs.append(RefSample(t=t, mat_gb=mat_dev @ self.mat_b_ref.T,
-                                    has_heading=heading_true_deg is not None,
+        mat_gb = _mat_from_euler_scalar(roll_deg * DEG, pitch_deg * DEG, (heading_true_deg or 0.0) * DEG)
+        if self._ref_mounted:                   # C_dev^g C_b^dev; an ideal mounting needs no product
+            mat_gb = mat_gb @ self.mat_b_ref.T
+        self._refs.append(RefSample(t=t, mat_gb=mat_gb, has_heading=heading_true_deg is not None,
                                     speed_vessel=None if speed_vessel_mps is None else np.asarray(speed_vessel_mps, float)))
 
     # ----- processing ------------------------------------------------------------------------
