@@ -8,19 +8,27 @@ four 8-byte frames sharing a counter; drivers/dbc/sins_fd.dbc: one 64-byte CAN F
 A signal map (configuration) names the DBC signals: gyro x/y/z, accel x/y/z, their units (the
 unit says increment or rate), the counter, and optionally status, temperature and device time.
 The messages that carry any mapped signal make up one sample; a sample is assembled when every
-one of them has arrived with the same counter. Sets still incomplete when ``max_pending`` newer
-counters have started are dropped and counted (``incomplete_sets``).
+one of them has arrived with the same counter. Assembly (docs/can-imu-protocol.md, "Assembly
+rules"), in serial-number arithmetic modulo the counter's modulus M (from its bit length in the
+DBC): the newest counter seen is the head, kept unwrapped. A frame whose counter is the head or
+less than ``max_pending`` behind it belongs to that recent sample; 1..M/2 ahead is newer (the
+head moves to it); anything else is a late part of a set already gone (``late_parts``). A set
+still incomplete once the head is ``max_pending`` or more ahead of it is dropped and counted
+(``incomplete_sets``), so a frame can only join one of the last ``max_pending`` sets. A part
+that differs from the copy already held for the same counter and ID is another sample (a whole
+counter cycle later), never merged; with receive timestamps a silence longer than half a
+counter cycle drops every open set; without them, after a run of late parts (two samples' worth
+of frames, nothing else between) the next one restarts the window.
 """
 from __future__ import annotations
 
 import math
 import struct
-from collections import OrderedDict, deque
 from pathlib import Path
 
 import cantools
 
-from .framing import ByteFramer, NEED_MORE, REJECT, SequenceTracker
+from .framing import ByteFramer, NEED_MORE, REJECT
 from .samples import ImuSample
 
 G0 = 9.80665
@@ -84,7 +92,7 @@ class ImuCanParser(ByteFramer):
                  variant: str = "classic", signal_map: dict | None = None,
                  max_pending: int = 8):
         super().__init__("messages", "unknown_ids", "error_frames", "incomplete_sets",
-                         "duplicate_parts", "decode_errors")
+                         "duplicate_parts", "late_parts", "decode_errors")
         if variant not in DEFAULT_DBC:
             raise ValueError(f"variant must be 'classic' or 'fd', not {variant!r}")
         if rate_hz <= 0:
@@ -93,12 +101,24 @@ class ImuCanParser(ByteFramer):
         self.dt = 1.0 / self.rate_hz
         self.db = cantools.database.load_file(str(dbc or DEFAULT_DBC[variant]))
         self.map = dict(DEFAULT_SIGNAL_MAPS[variant] if signal_map is None else signal_map)
-        self.max_pending = max_pending
         self._resolve_map()
-        self._pending: OrderedDict[int, dict[int, dict]] = OrderedDict()
-        self._done: deque[int] = deque(maxlen=max_pending)   # recently completed counters
-        self._seq = SequenceTracker(self.counter_modulus, self.counters)
-        self._time = SequenceTracker(1 << 32, {"sequence_gaps": 0, "missing_frames": 0})
+        if not 1 <= max_pending <= self.counter_modulus // 2:
+            raise ValueError(f"max_pending must be 1..{self.counter_modulus // 2} (half the "
+                             f"counter modulus {self.counter_modulus}), not {max_pending}")
+        self.max_pending = max_pending
+        self._n_parts = len(self.parts)
+        # Every set is keyed by its unwrapped counter. _head: the newest unwrapped counter seen.
+        self._head: int | None = None
+        self._pending: dict[int, dict[int, dict]] = {}   # open sets: unwrapped -> {id: values}
+        self._done: dict[int, dict[int, dict]] = {}      # emitted sets still in the window
+        self._emitted: int | None = None                  # newest unwrapped counter emitted
+        self._holes: set[int] = set()    # counted missing, still in the window (may come late)
+        self._last_t: float | None = None                 # receive time of the last frame
+        self._stale_run = 0                               # consecutive late parts
+        # A silence this long (receive timestamps) cannot be told apart from wraps by counter.
+        self._silence_s = (self.counter_modulus // 2) * self.dt
+        self._time_last: int | None = None                # device time: last raw value
+        self._time_us = 0                                 # device time: unwrapped us
 
     def _resolve_map(self) -> None:
         m = self.map
@@ -198,24 +218,108 @@ class ImuCanParser(ByteFramer):
             c["framing_errors"] += 1
             return
         c["frames"] += 1
-        counter = int(values[self.map["counter"]])
-        if counter in self._done:
-            # A late copy of a part of a set already emitted: must not open a stray set.
-            c["duplicate_parts"] += 1
+        u = self._place(int(values[self.map["counter"]]) % self.counter_modulus, timestamp)
+        if u is None:
             return
-        parts = self._pending.get(counter)
+        parts = self._pending.get(u)
         if parts is None:
-            parts = self._pending[counter] = {}
-            while len(self._pending) > self.max_pending:
-                self._pending.popitem(last=False)
-                c["incomplete_sets"] += 1
-        if arb in parts:
-            c["duplicate_parts"] += 1
+            held = self._done.get(u)
+            if held is not None:             # that set was emitted: every ID is in it
+                if held[arb] == values:      # a late copy of one of its parts
+                    c["duplicate_parts"] += 1
+                    return
+                u = self._next_cycle(u)      # same counter, other data: another sample
+            parts = self._pending[u] = {}
+        elif arb in parts:
+            if parts[arb] == values:
+                c["duplicate_parts"] += 1
+                return
+            u = self._next_cycle(u)          # never merged into the held set: it is dropped
+            parts = self._pending[u] = {}
         parts[arb] = values
-        if len(parts) == len(self.parts):
-            del self._pending[counter]
-            self._done.append(counter)
-            out.append(self._sample(counter, parts, timestamp))
+        if len(parts) == self._n_parts:
+            del self._pending[u]
+            self._done[u] = parts
+            out.append(self._sample(u, parts, timestamp))
+
+    def _place(self, counter: int, timestamp) -> int | None:
+        """Unwrapped counter of the set a frame with this counter belongs to (None: a late
+        part, dropped); moves the head."""
+        head = self._head
+        if timestamp is not None:
+            last, self._last_t = self._last_t, timestamp
+            if head is not None and last is not None and timestamp - last > self._silence_s:
+                # Nothing for over half a counter cycle: every open set is stale. The wraps
+                # lost meanwhile come from the elapsed time (t_sensor stays continuous).
+                m = self.counter_modulus
+                step = (counter - head) % m
+                wraps = max(0, round(((timestamp - last) / self.dt - step) / m))
+                self._stale_run = 0
+                self._advance(head + (step + wraps * m or m), retire_all=True)
+                return self._head
+        if head is None:
+            self._head = counter
+            return counter
+        m = self.counter_modulus
+        ahead = (counter - head) % m
+        if ahead == 0 or m - ahead < self.max_pending:   # the head or one of the recent sets
+            self._stale_run = 0
+            return head - (m - ahead) % m
+        if ahead <= m // 2:                               # newer (serial-number arithmetic)
+            self._stale_run = 0
+            self._advance(head + ahead)
+            return self._head
+        # Older than the window: a late part of a set already dropped or emitted. A run of
+        # them (two samples' worth, no other frame between) means the head is wrong: an outage
+        # of over half a counter cycle without receive times. The frame then starts anew.
+        self._stale_run += 1
+        if self._stale_run <= 2 * self._n_parts:
+            self.counters["late_parts"] += 1
+            return None
+        self._stale_run = 0
+        self._advance(head + ahead, retire_all=True)
+        return self._head
+
+    def _next_cycle(self, u: int) -> int:
+        """A part already held for counter ``u`` came again with other data: it starts the
+        sample one counter cycle after ``u`` (the held set is dropped as incomplete)."""
+        self._advance(u + self.counter_modulus)
+        return self._head
+
+    def _advance(self, head: int, retire_all: bool = False) -> None:
+        """Move the head; sets ``max_pending`` or more behind it leave the window."""
+        self._head = head
+        limit = head - self.max_pending
+        if self._pending:
+            old = [u for u in self._pending if retire_all or u <= limit]
+            for u in old:
+                del self._pending[u]
+            self.counters["incomplete_sets"] += len(old)
+        if self._done:
+            for u in [u for u in self._done if retire_all or u <= limit]:
+                del self._done[u]
+        if self._holes:
+            self._holes = set() if retire_all else {h for h in self._holes if h >= limit}
+
+    def _count_gap(self, u: int) -> None:
+        """sequence_gaps / missing_frames between emitted samples. A sample emitted after a
+        newer one (its last frame came late) fills the gap counted before: taken back."""
+        c, last = self.counters, self._emitted
+        if last is None or u > last:
+            if last is not None and u - last > 1:
+                c["sequence_gaps"] += 1
+                c["missing_frames"] += u - last - 1
+                self._holes.update(range(max(last + 1, self._head - self.max_pending), u))
+            self._emitted = u
+        elif u in self._holes:
+            holes = self._holes
+            holes.discard(u)
+            c["missing_frames"] -= 1
+            left, right = u - 1 in holes, u + 1 in holes
+            if not left and not right:
+                c["sequence_gaps"] -= 1          # the whole gap was this sample
+            elif left and right:
+                c["sequence_gaps"] += 1          # one gap split in two
 
     def flush(self) -> list:
         """End of stream: remaining records are parsed, sets still open count as incomplete."""
@@ -224,7 +328,7 @@ class ImuCanParser(ByteFramer):
         self._pending.clear()
         return out
 
-    def _sample(self, counter: int, parts: dict, timestamp) -> ImuSample:
+    def _sample(self, u: int, parts: dict, timestamp) -> ImuSample:
         values: dict = {}
         for v in parts.values():
             values.update(v)
@@ -234,10 +338,18 @@ class ImuCanParser(ByteFramer):
         dt = self.dt
         dtheta = tuple(g * dt for g in gyro) if self.gyro_is_rate else tuple(gyro)
         dv = tuple(a * dt for a in accel) if self.accel_is_rate else tuple(accel)
-        unwrapped = self._seq.update(counter)
-        t_sensor = unwrapped * dt
+        self._count_gap(u)
+        counter = u % self.counter_modulus
+        t_sensor = u * dt
         if m.get("time_us"):
-            t_sensor = self._time.update(int(values[m["time_us"]])) * 1e-6
+            raw = int(values[m["time_us"]]) & 0xFFFFFFFF
+            if self._time_last is None:
+                self._time_us = raw
+            else:                       # signed step: a sample emitted late steps back
+                step = (raw - self._time_last) & 0xFFFFFFFF
+                self._time_us += step - (1 << 32) if step >= 1 << 31 else step
+            self._time_last = raw
+            t_sensor = self._time_us * 1e-6
         flags = []
         status = None
         if m.get("status"):
@@ -272,7 +384,7 @@ class ImuCanEncoder:
     def __init__(self, rate_hz: float = 200.0, dbc: str | Path | None = None,
                  variant: str = "classic", signal_map: dict | None = None):
         # Reuse the parser's map resolution so both sides agree on messages and units.
-        self._p = ImuCanParser(rate_hz, dbc, variant, signal_map)
+        self._p = ImuCanParser(rate_hz, dbc, variant, signal_map, max_pending=1)
         self.dt = self._p.dt
 
     def encode(self, dtheta_s, dv_s, counter: int, status: int = 0,

@@ -8,7 +8,8 @@ the state: connecting -> up -> stalled | lost -> connecting ... -> stopped.
 
 Every read is handed on as (bytes, arrival CLOCK_REALTIME ns). CAN frames are handed on as
 `polar.raw.can` records (interfaces.md: id u32 LE | flags u8 | length u8 | data), the same
-bytes a capture stores, so live data and replay take the same path.
+bytes a capture stores, so live data and replay take the same path. A CAN device whose frames
+are CAN FD (imu-can variant "fd") gets an FD bus (`can_bus_kwargs`).
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import struct
 import time
 from typing import Awaitable, Callable, Protocol
 
-from gateway.config import DeviceConfig, host_port
+from gateway.config import ConfigError, DeviceConfig, host_port
 
 log = logging.getLogger(__name__)
 
@@ -160,13 +161,52 @@ class CanLink:
             self.bus.shutdown()
 
 
-async def open_can(dev: DeviceConfig) -> CanLink:
-    import can
+# python-can interfaces the gateway can open as CAN FD. socketcan: fd=True (CAN_RAW_FD_FRAMES;
+# the bit rates, nominal and data, are the OS's: ip link set can0 type can bitrate 500000
+# dbitrate 2000000 fd on). virtual: fd=True and protocol CAN_FD (no bit rates). slcan is not one:
+# the Lawicel protocol has no FD, python-can's FD frames on slcan are the CANable 2.0 firmware's
+# extension and need a data bit rate, which the configuration has no key for.
+CAN_FD_INTERFACES = ("socketcan", "virtual")
+
+
+def can_fd(dev: DeviceConfig) -> bool:
+    """Whether the device sends CAN FD frames: an imu-can device whose messages are FD, i.e.
+    ``driver_options.variant = "fd"`` (the shipped sins_fd.dbc) or a ``dbc`` whose messages
+    the parser uses are FD frames (cantools' is_fd: VFrameFormat *CAN_FD)."""
+    if dev.driver != "imu-can":
+        return False
+    try:
+        from drivers import registry
+        parser = registry.create(dev.driver, dev.as_driver_dict())
+    except Exception:      # a bad option is the parser's configuration error, reported there
+        return dev.driver_options.get("variant") == "fd"
+    return any(m.is_fd for m in parser.parts.values())
+
+
+def can_bus_kwargs(dev: DeviceConfig) -> dict:
+    """The can.Bus arguments for a device; ConfigError for CAN FD on an interface without it."""
+    fd = can_fd(dev)
+    if fd and dev.can_interface not in CAN_FD_INTERFACES:
+        raise ConfigError(
+            f'devices.{dev.name}.can_interface: "{dev.can_interface}" cannot open CAN FD, which '
+            f'the device\'s driver_options need (variant "fd" or an FD dbc); use '
+            f'{" or ".join(CAN_FD_INTERFACES)}')
     kwargs: dict = {"interface": dev.can_interface, "channel": dev.port}
     if dev.can_interface != "virtual":
-        kwargs["bitrate"] = dev.can_bitrate
+        kwargs["bitrate"] = dev.can_bitrate   # slcan sets it; socketcan's is the OS's (ip link)
     if dev.can_interface == "slcan":
         kwargs["sleep_after_open"] = 0.0   # the default sleeps 2 s
+    if fd:
+        kwargs["fd"] = True
+        if dev.can_interface == "virtual":
+            import can
+            kwargs["protocol"] = can.CanProtocol.CAN_FD
+    return kwargs
+
+
+async def open_can(dev: DeviceConfig) -> CanLink:
+    import can
+    kwargs = can_bus_kwargs(dev)
     # bus creation may block (slcan opens a serial port): keep it off the loop
     bus = await asyncio.to_thread(lambda: can.Bus(**kwargs))
     try:
@@ -194,6 +234,8 @@ class DeviceTask:
         self.dev = dev
         self.on_data = on_data
         self.on_state = on_state
+        if opener is None and dev.transport == "can" and dev.can_interface not in CAN_FD_INTERFACES:
+            can_bus_kwargs(dev)    # CAN FD on an interface without it: ConfigError now (exit 2)
         self.opener = opener or OPENERS[dev.transport]
         self.state = "connecting"
         self.state_since = time.monotonic()

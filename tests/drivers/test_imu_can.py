@@ -130,3 +130,274 @@ def test_error_frames_counted():
     err = can.Message(is_error_frame=True, arbitration_id=0, data=b"")
     assert parser.feed_message(err) == []
     assert parser.counters["error_frames"] == 1
+
+
+# -- lost frames, wrap-around, late frames: the assembly window -------------------------------
+
+RATE = 200.0
+DT = 1.0 / RATE
+
+
+def _truth(n, seed, start=0):
+    """n distinct samples (every field differs from sample to sample), counters start + k."""
+    rng = __import__("numpy").random.default_rng(seed)
+    return [dict(k=start + i,
+                 dtheta=tuple(float(v) for v in rng.uniform(-0.1, 0.1, 3)),
+                 dv=tuple(float(v) for v in rng.uniform(-1.0, 1.0, 3)),
+                 status=int(rng.integers(0, 2)) << 8, temperature=float(rng.uniform(-5, 40)))
+            for i in range(n)]
+
+
+def _frames(enc, s):
+    return enc.encode(s["dtheta"], s["dv"], s["k"], status=s["status"],
+                      temperature_c=round(s["temperature"], 2))
+
+
+def _feed(parser, frames, path):
+    """frames: (sample index k, arbitration id, data, is_fd); timestamps k * DT (messages) or
+    none at all (polar.raw.can records, the gateway's live path)."""
+    if path == "messages":
+        return parser.feed_messages([(a, d, fd, k * DT) for k, a, d, fd in frames]) + parser.flush()
+    data = b"".join(encode_raw_record(a, d, fd) for _, a, d, fd in frames)
+    return parser.feed(data) + parser.flush()
+
+
+def _check_samples(out, truth, parser, lsb_angle=1e-9, lsb_vel=1e-8):
+    """Every emitted sample is the encoded one with the same counter and the same time."""
+    by_k = {s["k"]: s for s in truth}
+    for s in out:
+        k = round(s.t_sensor / DT)
+        assert s.t_sensor == pytest.approx(k * DT, abs=1e-9)
+        assert k in by_k, k
+        e = by_k[k]
+        assert s.counter == e["k"] % parser.counter_modulus
+        assert s.dtheta_s == pytest.approx(e["dtheta"], abs=lsb_angle)
+        assert s.dv_s == pytest.approx(e["dv"], abs=lsb_vel)
+        assert s.extra["status"] == e["status"]
+        assert s.temperature_c == pytest.approx(e["temperature"], abs=0.006)
+        assert s.flags == (("temperature_warning",) if e["status"] else ())
+    return [round(s.t_sensor / DT) for s in out]
+
+
+def _runs(ks):
+    """Number of runs of consecutive values in a sorted list."""
+    return sum(1 for i, k in enumerate(ks) if i == 0 or ks[i - 1] != k - 1)
+
+
+@pytest.mark.parametrize("path", ["messages", "records"])
+@pytest.mark.parametrize("loss", [0.003, 0.01, 0.05, 0.2])
+def test_lost_frames_never_merge_two_samples(loss, path):
+    rng = __import__("numpy").random.default_rng(int(loss * 1000) + 7)
+    n = 2000                                   # 7.8 counter cycles
+    truth = _truth(n, seed=11)
+    enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
+    forced = {5: {0}, 9: {3}, 253: {1}, 254: {0, 3}, 255: {2}, 256: {0}, 261: set(),
+              509: {0, 1, 2}, 510: {3}, 511: {0, 1, 2, 3}, 512: {1}}   # first/last/wrap
+    frames, lost = [], {}
+    for s in truth:
+        parts = _frames(enc, s)
+        k = s["k"]
+        if k in forced:
+            gone = forced[k]
+        elif 0 < k < n - 1:
+            gone = {i for i in range(4) if rng.random() < loss}
+        else:
+            gone = set()                       # first and last intact: gaps are between them
+        if gone:
+            lost[k] = len(gone)
+        frames += [(k, *p) for i, p in enumerate(parts) if i not in gone]
+    out = _feed(parser, frames, path)
+    ks = _check_samples(out, truth, parser)
+    assert ks == sorted(ks) and len(set(ks)) == len(ks)
+    assert set(ks) == set(range(n)) - set(lost)      # every complete sample, nothing else
+    c = parser.counters
+    assert c["incomplete_sets"] == sum(1 for v in lost.values() if v < 4)
+    assert c["missing_frames"] == len(lost)
+    assert c["sequence_gaps"] == _runs(sorted(lost))
+    assert c["samples"] == n - len(lost) and c["duplicate_parts"] == 0
+    assert c["frames"] == len(frames)
+    # the colleague's case: 5 lost its first frame; 261 (counter 5 again) is its own sample
+    s261, = [s for s in out if round(s.t_sensor / DT) == 261]
+    assert s261.counter == 5 and s261.dv_s == pytest.approx(truth[261]["dv"], abs=1e-8)
+
+
+@pytest.mark.parametrize("p", [100, 250, 255])
+def test_incomplete_set_dropped_when_max_pending_newer_counters_started(p):
+    """The rule exactly, also across the wrap: set p (last frame missing) stays open while the
+    head is 1..7 ahead, a late frame still completes it; the 8th newer counter drops it."""
+    truth = _truth(12, seed=3, start=p)
+    enc = ImuCanEncoder(RATE)
+    parts = {s["k"]: _frames(enc, s) for s in truth}
+    for late in range(1, 9):
+        parser = ImuCanParser(RATE)
+        out = parser.feed_messages(parts[p][:3])
+        for k in range(p + 1, p + late + 1):
+            out += parser.feed_messages(parts[k][:1])          # newer counters start
+        dropped = parser.counters["incomplete_sets"]
+        out += parser.feed_messages(parts[p][3:])              # p's last frame, late
+        if late < 8:
+            assert dropped == 0
+            assert [round(s.t_sensor / DT) for s in out] == [p]
+            _check_samples(out, truth, parser)
+        else:
+            assert dropped == 1 and out == []
+            # the late frame is older than the window: a late part, nothing else changes
+            c = parser.counters
+            assert c["incomplete_sets"] == 1 and c["late_parts"] == 1 and c["samples"] == 0
+            out = parser.feed_messages(sum((parts[k][1:] for k in range(p + 1, p + 9)), []))
+            assert [round(s.t_sensor / DT) for s in out] == list(range(p + 1, p + 9))
+            _check_samples(out, truth, parser)
+
+
+@pytest.mark.parametrize("k0", [10, 254, 255])
+def test_two_consecutive_samples_interleaved_give_both(k0):
+    """Frames of k and k + 1 in random orders (each sample's own order kept or not), inside a
+    stream and across the wrap: both samples, right data and time, no loss counted."""
+    import itertools
+    rng = __import__("numpy").random.default_rng(k0)
+    truth = _truth(6, seed=k0, start=k0 - 2)
+    enc = ImuCanEncoder(RATE)
+    parts = {s["k"]: [(s["k"], *f) for f in _frames(enc, s)] for s in truth}
+    orders = [list(o) for o in itertools.islice(itertools.permutations(range(8)), 0, 40320, 97)]
+    orders.append([0, 1, 2, 4, 5, 6, 7, 3])          # k's last frame after all of k + 1
+    for order in orders:
+        pair = parts[k0] + parts[k0 + 1]
+        frames = parts[k0 - 2] + parts[k0 - 1] + [pair[i] for i in order] + parts[k0 + 2]
+        for path in ("messages", "records"):
+            parser = ImuCanParser(RATE)
+            out = _feed(parser, frames, path)
+            ks = _check_samples(out, truth, parser)
+            assert sorted(ks) == list(range(k0 - 2, k0 + 3)), order
+            c = parser.counters
+            assert c["incomplete_sets"] == 0 and c["duplicate_parts"] == 0
+            assert c["missing_frames"] == 0 and c["sequence_gaps"] == 0, (order, ks)
+
+
+def test_late_sample_fills_the_gap_it_was_counted_in():
+    truth = _truth(8, seed=5)
+    enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
+    p = {s["k"]: _frames(enc, s) for s in truth}
+    # 0, 1, then 3 before 2's last frame (2 emitted late), 4 lost, 5..7; 2 and 4 were a gap
+    frames = p[0] + p[1] + p[2][:3] + p[3] + p[2][3:] + p[5] + p[6] + p[7]
+    out = parser.feed_messages(frames)
+    assert [s.counter for s in out] == [0, 1, 3, 2, 5, 6, 7]
+    _check_samples(out, truth, parser)
+    c = parser.counters
+    assert c["missing_frames"] == 1 and c["sequence_gaps"] == 1 and c["incomplete_sets"] == 0
+
+
+def test_full_counter_cycle_of_silence_never_merges():
+    """Set 5 lost its first frame, then nothing for exactly 256 samples: sample 261 carries
+    counter 5 again. With receive times the silence drops set 5; on the record path (no times)
+    the repeated ID with other data does (the two paths differ only in how they notice)."""
+    truth = _truth(300, seed=8)
+    enc = ImuCanEncoder(RATE)
+    p = {s["k"]: [(s["k"], *f) for f in _frames(enc, s)] for s in truth}
+    # messages: 5's first frame lost; records: 5's last frame lost (261's first ID is held)
+    for path, first5 in (("messages", p[5][1:]), ("records", p[5][:3])):
+        frames = p[3] + p[4] + first5 + p[261] + p[262]
+        parser = ImuCanParser(RATE)
+        out = _feed(parser, frames, path)
+        ks = _check_samples(out, truth, parser)
+        assert ks == [3, 4, 261, 262], path
+        assert parser.counters["incomplete_sets"] == 1
+
+
+def test_silence_longer_than_half_a_cycle_drops_open_sets_and_keeps_time():
+    truth = _truth(700, seed=9)
+    enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
+    p = {s["k"]: [(s["k"], *f) for f in _frames(enc, s)] for s in truth}
+    frames = p[0] + p[1][:2] + p[2][:3] + p[600] + p[601] + p[602][1:] + p[603]
+    out = _feed(parser, frames, "messages")
+    assert _check_samples(out, truth, parser) == [0, 600, 601, 603]
+    assert parser.counters["incomplete_sets"] == 3
+
+
+def test_modulus_comes_from_the_dbc_counter(tmp_path):
+    """A 4-bit counter: modulus 16, max_pending at most 8; the window works at that size."""
+    dbc = tmp_path / "nibble.dbc"
+    dbc.write_text('''VERSION ""
+NS_ :
+BS_:
+BU_: IMU
+BO_ 64 IncA: 8 IMU
+ SG_ Seq : 0|4@1+ (1,0) [0|15] "" IMU
+ SG_ Gx : 4|20@1- (1e-9,0) [-0.0005|0.0005] "rad" IMU
+ SG_ Gy : 24|20@1- (1e-9,0) [-0.0005|0.0005] "rad" IMU
+ SG_ Gz : 44|20@1- (1e-9,0) [-0.0005|0.0005] "rad" IMU
+BO_ 65 IncB: 8 IMU
+ SG_ Seq : 0|4@1+ (1,0) [0|15] "" IMU
+ SG_ Ax : 4|20@1- (1e-8,0) [-0.005|0.005] "m/s" IMU
+ SG_ Ay : 24|20@1- (1e-8,0) [-0.005|0.005] "m/s" IMU
+ SG_ Az : 44|20@1- (1e-8,0) [-0.005|0.005] "m/s" IMU
+''')
+    smap = {"gyro": ["Gx", "Gy", "Gz"], "accel": ["Ax", "Ay", "Az"], "counter": "Seq"}
+    with pytest.raises(ValueError, match="max_pending"):
+        ImuCanParser(RATE, dbc=dbc, signal_map=smap, max_pending=9)
+    rng = __import__("numpy").random.default_rng(4)
+    enc = ImuCanEncoder(RATE, dbc=dbc, signal_map=smap)
+    parser = ImuCanParser(RATE, dbc=dbc, signal_map=smap, max_pending=4)
+    assert parser.counter_modulus == 16
+    truth, frames, lost = [], [], set()
+    for k in range(400):
+        s = dict(k=k, dtheta=tuple(rng.uniform(-4e-4, 4e-4, 3)),
+                 dv=tuple(rng.uniform(-4e-3, 4e-3, 3)))
+        truth.append(s)
+        parts = enc.encode(s["dtheta"], s["dv"], k)
+        gone = {i for i in range(2) if 0 < k < 399 and rng.random() < 0.1}
+        lost |= {k} if gone else set()
+        frames += [(k, *f) for i, f in enumerate(parts) if i not in gone]
+    out = _feed(parser, frames, "records")
+    for s in out:
+        k = round(s.t_sensor / DT)
+        assert s.counter == k % 16
+        assert s.dtheta_s == pytest.approx(truth[k]["dtheta"], abs=1e-9)
+        assert s.dv_s == pytest.approx(truth[k]["dv"], abs=1e-8)
+    assert sorted(round(s.t_sensor / DT) for s in out) == sorted(set(range(400)) - lost)
+    both = sum(1 for k in lost if not any(f[0] == k for f in frames))
+    assert parser.counters["incomplete_sets"] == len(lost) - both
+
+
+def test_fd_counter_wraps_at_65536_with_late_frames():
+    enc, parser = ImuCanEncoder(RATE, variant="fd"), ImuCanParser(RATE, variant="fd")
+    truth = _truth(12, seed=6, start=65530)
+    frames = [(s["k"], *_frames(enc, s)[0]) for s in truth]
+    frames[3], frames[4] = frames[4], frames[3]          # 65534 after 65533... swapped
+    del frames[8]                                        # 65538 (counter 2) lost
+    out = _feed(parser, frames, "records")
+    ks = [round(s.t_sensor / DT) for s in out]           # t_sensor from TimeUs
+    assert ks == [65530, 65531, 65532, 65534, 65533, 65535, 65536, 65537, 65539, 65540, 65541]
+    _check_samples(out, truth, parser, lsb_angle=1e-10, lsb_vel=1e-9)
+    c = parser.counters
+    assert c["missing_frames"] == 1 and c["sequence_gaps"] == 1 and c["incomplete_sets"] == 0
+
+
+def test_straggler_older_than_the_window_is_a_late_part():
+    truth = _truth(30, seed=12)
+    enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
+    p = {s["k"]: [(s["k"], *f) for f in _frames(enc, s)] for s in truth}
+    # 3's last frame comes 12 samples late; 13..15 have their frames open around it
+    frames = sum((p[k] if k != 3 else p[3][:3] for k in range(0, 15)), [])
+    frames += p[15][:2] + [p[3][3]] + p[15][2:] + sum((p[k] for k in range(16, 30)), [])
+    out = _feed(parser, frames, "records")
+    assert _check_samples(out, truth, parser) == [k for k in range(30) if k != 3]
+    c = parser.counters
+    assert c["late_parts"] == 1 and c["incomplete_sets"] == 1 and c["missing_frames"] == 1
+
+
+@pytest.mark.parametrize("outage", [130, 200, 247])
+def test_outage_over_half_a_cycle_without_times_restarts_the_window(outage):
+    """Records (no receive times): after more than M/2 samples lost the counters read as
+    older; two samples' worth of late parts, then the window restarts with the right time."""
+    n = 20 + outage + 30
+    truth = _truth(n, seed=outage)
+    enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
+    p = {s["k"]: [(s["k"], *f) for f in _frames(enc, s)] for s in truth}
+    frames = sum((p[k] for k in range(20)), []) + p[20][:2]          # 20 incomplete
+    frames += sum((p[k] for k in range(20 + outage, n)), [])
+    out = _feed(parser, frames, "records")
+    first = 20 + outage + 2                                              # two samples late
+    assert _check_samples(out, truth, parser) == list(range(20)) + list(range(first, n))
+    c = parser.counters
+    assert c["late_parts"] == 8 and c["incomplete_sets"] == 1
+    assert c["missing_frames"] == first - 20 and c["sequence_gaps"] == 1

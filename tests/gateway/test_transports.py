@@ -6,9 +6,10 @@ import time
 import tty
 
 import can
+import pytest
 
-from gateway.config import DeviceConfig
-from gateway.transports import DeviceTask, can_record, parse_can_records
+from gateway.config import ConfigError, DeviceConfig
+from gateway.transports import DeviceTask, can_bus_kwargs, can_record, open_can, parse_can_records
 
 
 def dev(port, transport="serial", **kw):
@@ -197,3 +198,111 @@ async def test_can_slcan_over_pty(pty_pair):
         assert parse_can_records(sink.chunks[0][0]) == [(0x101, 0, bytes(range(1, 9)))]
     finally:
         await stop(task, runner)
+
+
+def can_dev(channel, interface="virtual", **options):
+    return dev(channel, transport="can", driver="imu-can", can_interface=interface,
+               rate_hz=200.0, stall_timeout_s=5.0, driver_options=options)
+
+
+async def test_can_fd_device_on_virtual_bus_receives_fd_frames():
+    """variant "fd": the transport's bus is CAN FD and 64-byte FD frames (with and without bit
+    rate switch) come through as polar.raw.can records the FD parser turns into samples."""
+    from drivers.imu_can import ImuCanEncoder, ImuCanParser
+    links = []
+
+    async def opener(d):                 # the gateway's own opener, keeping the link to look at
+        links.append(await open_can(d))
+        return links[-1]
+
+    sink = Sink()
+    task = DeviceTask(can_dev("gw-test-canfd", variant="fd"), sink.data, opener=opener)
+    runner = await start(task)
+    sender = can.Bus(interface="virtual", channel="gw-test-canfd", fd=True,
+                     protocol=can.CanProtocol.CAN_FD)
+    enc = ImuCanEncoder(200.0, variant="fd")
+    try:
+        assert await until(lambda: task.state == "up")
+        assert links[0].bus.protocol == can.CanProtocol.CAN_FD
+        await asyncio.sleep(0.05)
+        for k in range(5):
+            msg, = enc.encode_messages((1e-5 * k, 0.0, -2e-5), (0.01, 0.0, 0.049), counter=k)
+            msg.bitrate_switch = k % 2 == 1
+            sender.send(msg)
+        assert await until(lambda: len(sink.chunks) == 5)
+        records = [r for c, _ in sink.chunks for r in parse_can_records(c)]
+        assert [(i, f & 0x18, len(p)) for i, f, p in records] == \
+            [(0x110, 0x08 | (0x10 if k % 2 else 0), 64) for k in range(5)]
+        parser = ImuCanParser(200.0, variant="fd")
+        samples = parser.feed(b"".join(c for c, _ in sink.chunks))
+        assert [s.counter for s in samples] == list(range(5))
+        assert samples[3].dtheta_s == pytest.approx((3e-5, 0.0, -2e-5), abs=1e-10)
+    finally:
+        sender.shutdown()
+        await stop(task, runner)
+
+
+async def test_classic_can_device_bus_stays_classic():
+    link = await open_can(can_dev("gw-test-classic"))
+    try:
+        assert link.bus.protocol == can.CanProtocol.CAN_20
+    finally:
+        await link.close()
+
+
+async def test_can_bus_arguments_fd_for_socketcan(monkeypatch, tmp_path):
+    """socketcan (not available on this kernel, so can.Bus is recorded): fd=True exactly for an
+    FD device: variant "fd" or a dbc whose messages are FD frames; bit rates stay the OS's."""
+    from drivers.imu_can import DEFAULT_DBC
+    made, real_bus = [], can.Bus
+
+    def fake_bus(**kwargs):
+        made.append(kwargs)
+        return real_bus(interface="virtual", channel="gw-test-fake")
+
+    monkeypatch.setattr(can, "Bus", fake_bus)
+    cases = [({"variant": "fd"}, True), ({}, False), ({"variant": "classic"}, False),
+             ({"dbc": str(DEFAULT_DBC["fd"])}, True), ({"dbc": str(DEFAULT_DBC["classic"])}, False)]
+    for options, fd in cases:
+        want = {"interface": "socketcan", "channel": "can0", "bitrate": 500000,
+                **({"fd": True} if fd else {})}
+        assert can_bus_kwargs(can_dev("can0", "socketcan", **options)) == want, options
+    for options, fd in cases[:2]:        # and open_can hands exactly those to can.Bus
+        link = await open_can(can_dev("can0", "socketcan", **options))
+        await link.close()
+        assert made[-1] == can_bus_kwargs(can_dev("can0", "socketcan", **options))
+        assert made[-1].get("fd", False) is fd
+    assert can_bus_kwargs(can_dev("gw-v", variant="fd")) == {
+        "interface": "virtual", "channel": "gw-v", "fd": True, "protocol": can.CanProtocol.CAN_FD}
+
+
+def test_can_fd_device_on_slcan_is_a_configuration_error(pty_pair):
+    fds, path = pty_pair
+    with pytest.raises(ConfigError) as err:
+        DeviceTask(can_dev(path, "slcan", variant="fd"), lambda data, t: None)
+    assert str(err.value).startswith('devices.imu.can_interface: "slcan" cannot open CAN FD')
+    DeviceTask(can_dev(path, "slcan"), lambda data, t: None)          # classic: fine
+
+
+def test_run_exits_2_for_can_fd_on_slcan(tmp_path, capsys, port):
+    from gateway.cli import main as cli_main
+    cfg = tmp_path / "fd-slcan.toml"
+    cfg.write_text(f"""[site]
+latitude_deg = 85.0
+longitude_deg = 10.0
+[devices.imu]
+role = "imu"
+driver = "imu-can"
+transport = "can"
+port = "/dev/ttyACM0"
+can_interface = "slcan"
+rate_hz = 200
+driver_options = {{variant = "fd"}}
+[zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+""")
+    assert cli_main(["run", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith('polar-gateway: devices.imu.can_interface: "slcan" cannot open CAN FD'), \
+        err
