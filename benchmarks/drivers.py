@@ -3,13 +3,17 @@
 Run: python3 benchmarks/drivers.py [--scale 0.2]
 - STIM300: 1 M datagrams 0x93 decoded from one buffer (vectorised ``feed_arrays``), and the
   streaming ``feed`` path that builds ImuSample objects.
-- NMEA: HDT-family sentences (HEHDT, GPHDT, GNHDT, HEROT) through our streaming path (framer +
-  parser + cycle assembly into AttitudeSample objects) and our vectorised bulk path
-  (``feed_arrays``: same checks and counters, column arrays), against ``pynmea2.parse`` on the
-  same lines (already split into strings for it).
+- NMEA: HDT-family sentences (HEHDT, GPHDT, GNHDT, HEROT) in 4096-byte reads through our
+  streaming path (framer + parser + cycle assembly into AttitudeSample objects) and our
+  vectorised bulk path (``feed_arrays``: same checks and counters, column arrays); and OCTANS
+  cycles (``encode_cycle`` "octans_std1": HEHDT PHTRO PHLIN PHSPD PHINF, about 125 bytes) one
+  read per cycle, as the simulator writes them and a replay feeds them. Both against
+  ``pynmea2.parse(check=True)`` on the same sentences (already split into strings for it).
 - CAN: our assembler (cantools decode + sample assembly) against cantools' own
   ``Database.decode_message`` on the same frames.
-Best of 3 runs each. Numbers depend on the machine; record them with the command in docs/drivers.md.
+Best of 3 runs each (5 for NMEA), process CPU time (the machine is shared: CPU time moves less
+than wall time under other people's load). Numbers depend on the machine; record them with the
+command in docs/drivers.md.
 """
 from __future__ import annotations
 
@@ -24,8 +28,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from drivers.imu_can import ImuCanEncoder, ImuCanParser  # noqa: E402
 from drivers.kvh1750 import Kvh1750Encoder, Kvh1750Parser  # noqa: E402
-from drivers.octans_nmea import OctansNmeaParser, sentence  # noqa: E402
+from drivers.octans_nmea import OctansNmeaParser, encode_cycle, sentence  # noqa: E402
 from drivers.octans_stdbin import OctansStdbinParser  # noqa: E402
+from drivers.samples import AttitudeSample  # noqa: E402
 from drivers.stim300 import Stim300Encoder, Stim300Parser  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "data")
@@ -34,9 +39,9 @@ DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "
 def best(fn, repeat=3) -> float:
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return min(times)
 
 
@@ -81,7 +86,7 @@ def bench_kvh(n: int) -> None:
     row("kvh1750 streaming feed", n, best(run))
 
 
-def bench_nmea(n: int) -> tuple[float, float]:
+def bench_nmea(n: int) -> None:
     # pynmea2 1.19.0 knows HDT and ROT but not THS, so THS is left out of the comparison.
     bodies = ["HEHDT,{:.3f},T", "GPHDT,{:.2f},T", "HEROT,{:.1f},A", "GNHDT,{:.2f},T"]
     lines = [sentence(bodies[i % 4].format((i * 0.37) % 360)) for i in range(n)]
@@ -95,29 +100,57 @@ def bench_nmea(n: int) -> tuple[float, float]:
         p.flush()
         assert p.counters["frames"] == n
 
-    r_stream = row("octans-nmea feed: framing+parse+cycles", n, best(ours),
-                   "AttitudeSample objects")
+    r_stream = row("octans-nmea feed: framing+parse+cycles", n, best(ours, 5),
+                   "4096-byte reads, AttitudeSample objects")
 
     def bulk():
         p = OctansNmeaParser()
         cols = p.feed_arrays(data)
         assert len(cols["sentence"]) == n
 
-    r_ours = row("octans-nmea feed_arrays: vectorised bulk", n, best(bulk), "column arrays")
+    r_bulk = row("octans-nmea feed_arrays: vectorised bulk", n, best(bulk, 5), "column arrays")
     try:
         import pynmea2
     except ImportError:
         print("pynmea2 not installed: pip install pynmea2")
-        return r_ours, float("nan")
+        return
 
-    def theirs():
-        for t in text:
-            pynmea2.parse(t, check=True)
+    def theirs(lines_text):
+        def run():
+            for t in lines_text:
+                pynmea2.parse(t, check=True)
+        return run
 
-    r_ref = row("pynmea2.parse(check=True), same lines", n, best(theirs))
-    print(f"{'':<44} bulk / pynmea2 = {r_ours / r_ref:.1f}x  (target >= 5x); "
-          f"streaming / pynmea2 = {r_stream / r_ref:.2f}x")
-    return r_ours, r_ref
+    r_ref = row("pynmea2.parse(check=True), same lines", n, best(theirs(text), 5))
+    print(f"{'':<44} streaming / pynmea2 = {r_stream / r_ref:.2f}x (target >= 5x); "
+          f"bulk / pynmea2 = {r_bulk / r_ref:.1f}x")
+
+    # One read per OCTANS cycle, as gateway.simulate writes a capture and the replay feeds it:
+    # the parser sees whole cycles of 5 sentences, never the 4096-byte reads above.
+    reads = []
+    for i in range(max(n // 8, 10)):
+        t = i / 10
+        reads.append(encode_cycle(AttitudeSample(
+            roll_deg=3.0 * np.sin(0.7 * t), pitch_deg=1.5 * np.sin(0.4 * t + 1.0),
+            heading_true_deg=(40.0 + 5.0 * np.sin(0.05 * t)) % 360,
+            surge_speed_mps=0.2 * np.sin(0.3 * t), sway_speed_mps=0.1 * np.cos(0.3 * t),
+            heave_speed_mps=0.3 * np.sin(0.9 * t)), "octans_std1"))
+    cycle_text = [ln for r in reads for ln in r.decode().split("\r\n") if ln]
+    k = len(cycle_text)
+
+    def per_cycle():
+        p = OctansNmeaParser()
+        got = sum(len(p.feed(r)) for r in reads) + len(p.flush())
+        assert got == len(reads) and p.counters["frames"] == k
+
+    t_cycle = best(per_cycle, 5)
+    r_cycle = row("octans-nmea feed: one read per cycle", k, t_cycle,
+                  f"{sum(map(len, reads)) / len(reads):.0f}-byte reads of 5 sentences: "
+                  f"{t_cycle / len(reads) * 1e6:.1f} us/read, {t_cycle / k * 1e6:.2f} us/sentence")
+    t_ref = best(theirs(cycle_text), 5)
+    r_cref = row("pynmea2.parse(check=True), same sentences", k, t_ref,
+                 f"{t_ref / k * 1e6:.2f} us/sentence (PH* only split, not converted)")
+    print(f"{'':<44} per-cycle reads / pynmea2 = {r_cycle / r_cref:.2f}x")
 
 
 def bench_stdbin(repeat: int) -> None:

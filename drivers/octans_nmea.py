@@ -22,9 +22,19 @@ it, a cycle is emitted when a sentence type already present in the current cycle
 (the device repeats its fixed sentence list every cycle). ``flush()`` emits the pending cycle.
 Within a cycle, a later sentence overwrites a field an earlier one set; an empty field sets
 nothing (it never becomes 0).
+
+Read paths of ``feed`` (same samples and counters whichever is taken, for any chunking; see
+tests/drivers/test_octans_nmea_equivalence.py): the span of whole lines of a read, from its
+first '$' to its last CR LF, is checked at once (``clean_lines_py`` / ``clean_lines_np``); a
+clean span of HDT and ROT lines of ``column_min_bytes`` or more is parsed as columns and its
+cycles built from them (``talker_columns``), another clean span line by line; a span with any
+doubt, and the bytes around it, go through the general framer (``frame_sentences_py`` /
+``frame_sentences``), which decides every byte.
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import re
 from dataclasses import dataclass
 
@@ -33,8 +43,8 @@ import numpy as np
 from .framing import new_counters, nmea_checksum
 from .samples import AttitudeSample
 
-_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)")
-_HEX = re.compile(r"[0-9A-Fa-f]{1,8}")
+_UTC = re.compile(r"\d{6}(\.\d*)?")
+_LAT = re.compile(r"\d{4}(\.\d*)?")
 
 OCTANS_STATUS_BITS = {
     0: "heading_invalid", 1: "roll_invalid", 2: "pitch_invalid", 3: "position_invalid",
@@ -62,9 +72,15 @@ PHINS_INVALID_BITS = 1 << 26
 
 def status_flags(word: int, product: str) -> tuple[list[str], bool]:
     """Named flags of a PHINF word and whether it says heading/roll/pitch are invalid."""
+    flags, invalid = _status_flags(word, product)
+    return list(flags), invalid
+
+
+@functools.lru_cache(maxsize=256)     # a device repeats its status word cycle after cycle
+def _status_flags(word: int, product: str) -> tuple[tuple[str, ...], bool]:
     table = PHINS_USER_STATUS_BITS if product == "phins" else OCTANS_STATUS_BITS
     invalid_mask = PHINS_INVALID_BITS if product == "phins" else OCTANS_INVALID_BITS
-    flags = [table.get(bit, f"status_bit_{bit}") for bit in range(32) if word >> bit & 1]
+    flags = tuple(table.get(bit, f"status_bit_{bit}") for bit in range(32) if word >> bit & 1)
     return flags, bool(word & invalid_mask)
 
 
@@ -76,11 +92,21 @@ class RangeError(ValueError):
     """A field that parses but is outside its physical range."""
 
 
+_NUMBER_CHARS = "0123456789.+-"
+_HEX_CHARS = "0123456789ABCDEFabcdef"
+
+
 def _num(text: str) -> float | None:
-    """Strict NMEA number: optional sign, digits, optional fraction; empty -> None."""
+    """Strict NMEA number: optional sign, digits, optional fraction; empty -> None.
+
+    Made only of the characters ``0-9 . + -`` (strip() leaves something exactly when another
+    character is present), a text is accepted by float() exactly when it has that syntax: no
+    exponent, space, '_', inf or nan can be spelt with them, and float() raises ValueError
+    otherwise. Half the cost of a regex match.
+    """
     if not text:
         return None
-    if not _NUMBER.fullmatch(text):
+    if text.strip(_NUMBER_CHARS):
         raise FieldError(text)
     return float(text)
 
@@ -93,7 +119,8 @@ def _req(text: str) -> float:
 
 
 def _hex(text: str) -> int:
-    if not _HEX.fullmatch(text):
+    """1 to 8 hex digits (int() alone would also take a sign, spaces, '_' and '0x')."""
+    if not 0 < len(text) <= 8 or text.strip(_HEX_CHARS):
         raise FieldError(text)
     return int(text, 16)
 
@@ -116,7 +143,7 @@ def _utc_s(text: str) -> float | None:
     """hhmmss.sss -> seconds of the UTC day."""
     if not text:
         return None
-    if not re.fullmatch(r"\d{6}(\.\d*)?", text):
+    if not _UTC.fullmatch(text):
         raise FieldError(text)
     h, m, s = int(text[0:2]), int(text[2:4]), float(text[4:])
     if h > 23 or m > 59 or s >= 61.0:
@@ -183,7 +210,7 @@ def _phspd(f, product):
 def _phcmp(f, product):
     lat = f[1]
     if lat:
-        if not re.fullmatch(r"\d{4}(\.\d*)?", lat) or f[2] not in ("N", "S"):
+        if not _LAT.fullmatch(lat) or f[2] not in ("N", "S"):
             raise FieldError(lat)
         lat_deg = int(lat[:2]) + float(lat[2:]) / 60.0
         lat_deg = -lat_deg if f[2] == "S" else lat_deg
@@ -289,6 +316,29 @@ def sentence_key(fields: list[str]) -> str:
     return addr
 
 
+# address (or 'PIXSE,SUB') -> (key, handler or None when unknown, minimum field count). Filled
+# on first sight: sentence_key and the table lookup then cost one dict lookup per sentence.
+# Bounded, as addresses come from the wire (only checksum-valid ones, but still).
+_ROUTES: dict[str, tuple] = {}
+_ROUTES_MAX = 1024
+
+
+def _route(fields: list[str]) -> tuple:
+    """(key, handler, minimum field count) of a sentence; see _ROUTES."""
+    addr = fields[0]
+    if addr == "PIXSE":               # keyed 'PIXSE,SUB'; never cached as plain 'PIXSE'
+        if len(fields) == 1:
+            return "PIXSE", None, 0
+        addr = "PIXSE," + fields[1]
+    route = _ROUTES.get(addr)
+    if route is None:
+        key = sentence_key(fields)
+        route = (key, *SENTENCES.get(key, (None, 0)))
+        if len(_ROUTES) < _ROUTES_MAX:
+            _ROUTES[addr] = route
+    return route
+
+
 # Framing outcome codes of frame_sentences, and sentence outcome codes of the field parsing.
 OK, TOO_LONG, TRUNCATED, NO_STAR, BAD_CHECKSUM, NON_PRINTABLE = range(6)
 GOOD, UNKNOWN, FIELD, RANGE = range(4)
@@ -385,12 +435,12 @@ def frame_sentences(buf: bytes, max_line: int) -> Framed:
 _TERM = re.compile(rb"[\r\n$]")
 _NON_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
 _HEX2 = re.compile(rb"[0-9A-Fa-f]{2}")
-SMALL_BUFFER = 4096   # below this, frame_sentences_py (numpy costs ~100 us per call)
+SMALL_BUFFER = 4096   # below this, the pure-Python framer and checks (numpy: ~100 us a call)
 
 
 def frame_sentences_py(buf: bytes, max_line: int) -> Framed:
-    """``frame_sentences`` in pure Python (same rules, same result; ``arr`` is None), for the
-    short reads of a live serial port."""
+    """``frame_sentences`` in pure Python (same rules, same result; ``arr`` is None), for short
+    buffers."""
     n = len(buf)
     starts, stops, codes, gap_sep, gap_discard = [], [], [], [], []
     pos, consumed = 0, n
@@ -504,8 +554,154 @@ def _bulk_standard(arr, start, stop, outcome, keys, cols, valid) -> None:
     valid[rows] = ~((kind_r == 1) & (letter == 86))   # THS mode V: heading invalid
 
 
+# -- clean spans ----------------------------------------------------------------------------
+# A read from the device is almost always whole good sentences back to back: '$' text '*hh'
+# CR LF. feed() checks that cheaply for the span from the first '$' to the last CR LF and then
+# needs no general framer; any doubt (garbage, a bad checksum, a lone CR or LF, a long line, a
+# non-printable byte) sends the span through the general framer, which decides every byte.
+
+_PRINTABLE_BYTES = bytes(range(0x20, 0x7F))
+_HEX_PAIR = {a + b: int(a + b, 16) for a in _HEX_CHARS for b in _HEX_CHARS}
+# XOR of a whole line '$' text '*' h1 h2 CR LF whose checksum h1h2 is right (256: not hex)
+_LINE_XOR = np.full((256, 256), 256, np.int16)
+for _pair, _value in _HEX_PAIR.items():
+    _a, _b = map(ord, _pair)
+    _LINE_XOR[_a, _b] = _value ^ _a ^ _b ^ 0x24 ^ 0x2A ^ 0x0D ^ 0x0A
+
+
+def _clean_span(buf: bytes) -> tuple[int, int]:
+    """(index of the first '$', index just past the last CR LF after it), or (0, 0)."""
+    lo = buf.find(b"$")
+    end = buf.rfind(b"\r\n")
+    if lo < 0 or end < lo:
+        return 0, 0
+    return lo, end + 2
+
+
+def _only_lines(span: bytes, k: int) -> bool:
+    """``span`` ('$' ... CR LF, k CR LF in it) is k lines '$' printable text without '$' CR LF."""
+    return (span.count(b"$") == k and span.count(b"\n$") == k - 1
+            and len(span.translate(None, _PRINTABLE_BYTES)) == 2 * k)
+
+
+def _prefix_xor(data: bytes) -> bytes:
+    """Byte i of the result is the XOR of data[0] .. data[i].
+
+    XOR has no carries, so XOR-ing the whole buffer, read as one integer, with itself shifted by
+    1, 2, 4, ... bytes folds every byte into all the bytes after it: log2(n) big-integer steps
+    instead of n Python ones.
+    """
+    n = len(data)
+    x = int.from_bytes(data, "little")
+    shift = 8
+    while shift < 8 * n:
+        x ^= x << shift
+        shift <<= 1
+    return (x & ((1 << 8 * n) - 1)).to_bytes(n, "little")
+
+
+def clean_lines_py(span: bytes, max_line: int) -> list[str] | None:
+    """The lines of ``span`` ('$' ... CR LF), decoded, without the CR LF, when every one is a
+    sentence that passes every framing check of ``frame_sentences`` (so each is one OK
+    candidate), else None. Pure Python, for short reads."""
+    k = span.count(b"\r\n")
+    if not _only_lines(span, k):
+        return None
+    lines = span.decode("ascii").split("\r\n")
+    lines.pop()                       # the span ends in CR LF: an empty last piece
+    xor = _prefix_xor(span)
+    pos = 0
+    for line in lines:
+        n = len(line)
+        # the text between '$' and '*' is xor[pos + 1 .. pos + n - 4]
+        if (n < 5 or n > max_line or line[-3] != "*"
+                or _HEX_PAIR.get(line[-2:]) != xor[pos + n - 4] ^ xor[pos]):
+            return None
+        pos += n + 2
+    return lines
+
+
+def clean_lines_np(span: bytes, max_line: int):
+    """``clean_lines_py`` with numpy, for long spans (_prefix_xor grows as n log n): (uint8
+    array, index of each line's '$', index of its CR) or None."""
+    k = span.count(b"\r\n")
+    if not _only_lines(span, k):
+        return None
+    arr = np.frombuffer(span, np.uint8)
+    cr = np.flatnonzero(arr == 13)        # exactly the k CRs of the CR LFs (_only_lines)
+    start = np.empty(k, np.intp)
+    start[0] = 0
+    start[1:] = cr[:-1] + 2
+    length = cr - start
+    if length.min() < 5 or length.max() > max_line or not (arr[cr - 3] == 42).all():
+        return None
+    # one XOR per whole line (CR LF included): the checksum digits are folded into _LINE_XOR
+    if not (np.bitwise_xor.reduceat(arr, start) == _LINE_XOR[arr[cr - 2], arr[cr - 1]]).all():
+        return None
+    return arr, start, cr
+
+
+_HDT_ROT = np.array(["HDT", "ROT"], object)
+
+
+@functools.lru_cache(maxsize=None)
+def _talker_span_pattern(max_line: int) -> re.Pattern | None:
+    """Whole lines of HDT and ROT in their usual shape, '$ttHDT,<heading>,T*hh' and
+    '$ttROT,<rate>,A*hh' CR LF: framed OK, printable, a talker address (5 printable characters,
+    no ',' or '$', not 'P' first), number characters only (no sign on the heading), at most
+    ``max_line`` long (12 bytes besides the number)."""
+    if max_line < 13:
+        return None
+    width = max_line - 12
+    line = (rb"\$[\x20-\x23\x25-\x2b\x2d-\x4f\x51-\x7e][\x20-\x23\x25-\x2b\x2d-\x7e]"
+            rb"(?:HDT,[0-9.]{1,%d},T|ROT,[0-9.+-]{1,%d},A)\*[0-9A-Fa-f]{2}\r\n" % (width, width))
+    # atomic: a line can match only one way (it ends at its CR LF), and not keeping
+    # backtracking points makes the match a third cheaper
+    return re.compile(rb"(?>%s)*" % line)
+
+
+def talker_columns(span: bytes, max_line: int):
+    """Every line of ``span`` ('$' ... CR LF) as a good HDT or ROT (status A) sentence:
+    (is ROT per line, bool array; its value, float, a heading of 360 already 0; index of its
+    '$'; index of its CR), or None when any line is anything else (THS, status V, an empty or
+    signed heading, ... : the line-by-line path then decides). One regex match over the span
+    does every check but the checksum, the number syntax and the range: about 0.25 us per line
+    in all, against 3 us line by line."""
+    pattern = _talker_span_pattern(max_line)
+    if pattern is None or not pattern.fullmatch(span):
+        return None
+    arr = np.frombuffer(span, np.uint8)
+    start = np.flatnonzero(arr == 36)     # one '$' per line, at its start
+    end = np.append(start[1:], arr.size)
+    # one XOR per whole line (CR LF included): the checksum digits are folded into _LINE_XOR
+    if not (np.bitwise_xor.reduceat(arr, start) == _LINE_XOR[arr[end - 4], arr[end - 3]]).all():
+        return None
+    try:                                  # two commas per line: every other piece is a number
+        values = list(map(float, span.split(b",")[1::2]))
+    except ValueError:                    # number characters but not a number: '.', '1.2.'
+        return None
+    rot = arr[start + 3] == 82            # 'R'
+    if max(values) >= 360.0:              # headings are unsigned here, rates unbounded
+        v = np.array(values)
+        if (~rot & (v > 360.0)).any():
+            return None
+        for i in np.flatnonzero(~rot & (v == 360.0)).tolist():
+            values[i] = 0.0
+    return rot, values, start, end - 2
+
+
+def _talker_values(is_rot: bool, value: float) -> dict:
+    """What _hdt / _rot return for a line of ``talker_columns``."""
+    return {"extra": {"rate_of_turn_dpm": value}} if is_rot else {"heading_true_deg": value}
+
+
 class OctansNmeaParser:
     """Streaming parser of OCTANS/PHINS NMEA output; emits one AttitudeSample per cycle."""
+
+    # Clean spans of at least this many bytes try the HDT/ROT column parse (talker_columns):
+    # its numpy and regex calls cost about 10 us whatever the size, the line-by-line path
+    # about 3 us per sentence. An attribute, so that tests can force either path.
+    column_min_bytes = 256
 
     def __init__(self, product: str = "octans", cycle_leader: str | None = None,
                  max_line: int = 200):
@@ -530,9 +726,28 @@ class OctansNmeaParser:
     # -- framing -----------------------------------------------------------------------------
     def feed(self, data: bytes) -> list[AttitudeSample]:
         """Parse ``data`` (any chunk of the stream); returns the cycles it completed."""
-        c = self.counters
-        c["bytes"] += len(data)
+        self.counters["bytes"] += len(data)
         buf = self._buf + bytes(data) if self._buf else bytes(data)
+        out: list[AttitudeSample] = []
+        # Framing is local (a candidate runs from its '$' to the next CR, LF or '$'), so the
+        # bytes before the first '$', the span of whole lines up to the last CR LF and the rest
+        # can be framed one after the other with the same result as all at once.
+        lo, hi = _clean_span(buf)
+        rest = buf
+        if hi:
+            if lo:
+                self._feed_framed(buf[:lo], out)
+            span = buf if lo == 0 and hi == len(buf) else buf[lo:hi]
+            if not self._feed_clean(span, out):
+                self._feed_framed(span, out)
+            rest = buf[hi:]
+        self._buf = rest[self._feed_framed(rest, out):] if rest else b""
+        return out
+
+    def _feed_framed(self, buf: bytes, out: list) -> int:
+        """The general framer over ``buf``: every candidate and every byte between them decided
+        and counted. Returns the bytes consumed (the rest is an incomplete sentence)."""
+        c = self.counters
         if len(buf) < SMALL_BUFFER:
             fr = frame_sentences_py(buf, self.max_line)
             starts, stops, codes, gap_sep, gap_discard = (
@@ -541,7 +756,6 @@ class OctansNmeaParser:
             fr = frame_sentences(buf, self.max_line)
             starts, stops, codes = fr.start.tolist(), fr.stop.tolist(), fr.code.tolist()
             gap_sep, gap_discard = fr.gap_sep.tolist(), fr.gap_discard.tolist()
-        out: list[AttitudeSample] = []
         for i, code in enumerate(codes):
             c["separator_bytes"] += gap_sep[i]
             if gap_discard[i]:
@@ -549,14 +763,43 @@ class OctansNmeaParser:
             c["sentences"] += 1
             start, stop = starts[i], stops[i]
             if code == OK:
-                self._dispatch(buf[start + 1:stop - 3], stop - start, out)
+                self._dispatch(buf[start + 1:stop - 3].decode("ascii"), stop - start, out)
             else:
                 self._count_bad_frame(code, 1 if code == TOO_LONG else stop - start)
         c["separator_bytes"] += fr.tail_sep
         if fr.tail_discard:
             self._drop(fr.tail_discard)
-        self._buf = buf[fr.consumed:]
-        return out
+        return fr.consumed
+
+    def _feed_clean(self, span: bytes, out: list) -> bool:
+        """``span`` ('$' ... CR LF) when it is only good-framed sentences; False (nothing done)
+        when it is not, and the general framer must decide."""
+        if len(span) >= self.column_min_bytes:
+            columns = talker_columns(span, self.max_line)
+            if columns is not None and self._talker_cycles(columns, out):
+                return True
+        if len(span) < SMALL_BUFFER:
+            lines = clean_lines_py(span, self.max_line)
+            if lines is None:
+                return False
+            self._count_lines(len(lines))
+            for line in lines:
+                self._dispatch(line[1:-3], len(line), out)
+            return True
+        lines = clean_lines_np(span, self.max_line)
+        if lines is None:
+            return False
+        _, start, cr = lines
+        self._count_lines(start.size)
+        text = span.decode("ascii")
+        for s, e in zip(start.tolist(), cr.tolist()):
+            self._dispatch(text[s + 1:e - 3], e - s, out)
+        return True
+
+    def _count_lines(self, k: int) -> None:
+        """k sentence candidates, each followed by its CR LF."""
+        self.counters["sentences"] += k
+        self.counters["separator_bytes"] += 2 * k
 
     def _count_bad_frame(self, code: int, nbytes: int) -> None:
         c = self.counters
@@ -571,7 +814,7 @@ class OctansNmeaParser:
     def flush(self) -> list[AttitudeSample]:
         """End of stream: a partial sentence is a framing error; emit the pending cycle."""
         if self._buf:
-            # frame_sentences leaves only an incomplete sentence ('$' ...) in the buffer
+            # the framers leave only an incomplete sentence ('$' ...) in the buffer
             self.counters["sentences"] += 1
             self._count_bad_frame(TRUNCATED, len(self._buf))
             self._buf = b""
@@ -582,18 +825,22 @@ class OctansNmeaParser:
         self._lost = True
 
     # -- sentences ---------------------------------------------------------------------------
-    def _dispatch(self, text: bytes, nbytes: int, out: list) -> None:
+    def _dispatch(self, text: str, nbytes: int, out: list) -> None:
         """A framed, checksum-valid, printable sentence (between '$' and '*')."""
         c = self.counters
         outcome, key, values = self._parse_fields(text)
-        if outcome == UNKNOWN:
+        if outcome == GOOD:
+            self._accept(key, values, nbytes, out)
+        elif outcome == UNKNOWN:
             c["unknown"] += 1
             c["frame_bytes"] += nbytes
-            return
-        if outcome != GOOD:
+        else:
             c["out_of_range" if outcome == RANGE else "field_errors"] += 1
             self._drop(nbytes)
-            return
+
+    def _accept(self, key: str, values: dict, nbytes: int, out: list) -> None:
+        """A good sentence: counted, into the cycle."""
+        c = self.counters
         c["frames"] += 1
         c["frame_bytes"] += nbytes
         if self._lost:
@@ -601,13 +848,11 @@ class OctansNmeaParser:
             self._lost = False
         self._add(key, values, out)
 
-    def _parse_fields(self, text: bytes) -> tuple[int, str | None, dict | None]:
-        fields = text.decode("ascii").split(",")
-        key = sentence_key(fields)
-        entry = SENTENCES.get(key)
-        if entry is None:
+    def _parse_fields(self, text: str) -> tuple[int, str | None, dict | None]:
+        fields = text.split(",")
+        key, handler, min_fields = _ROUTES.get(fields[0]) or _route(fields)
+        if handler is None:
             return UNKNOWN, key, None
-        handler, min_fields = entry
         try:
             if len(fields) < min_fields:
                 raise FieldError("too few fields")
@@ -616,6 +861,51 @@ class OctansNmeaParser:
             return RANGE, key, None
         except (FieldError, ValueError):
             return FIELD, key, None
+
+    # -- HDT / ROT columns ------------------------------------------------------------------
+    def _talker_cycles(self, columns, out: list) -> bool:
+        """Cycles of a span of good HDT/ROT lines (``talker_columns``): the whole cycles inside
+        it built from the columns, the lines before the first and from the last cycle start
+        one by one. False (nothing done) when it holds no whole cycle."""
+        rot, values, start, cr = columns
+        keys = _HDT_ROT[rot.view(np.int8)].tolist()
+        bounds = self._cycle_starts(rot, keys)
+        if len(bounds) < 2:
+            return False
+        self._count_lines(len(keys))
+        first, last = bounds[0], bounds[-1]
+        for i in range(first):            # they continue the pending cycle
+            self._accept(keys[i], _talker_values(rot[i], values[i]), int(cr[i] - start[i]), out)
+        out.extend(self._emit())          # a cycle ends where the first whole one starts
+        tail = [(keys[i], _talker_values(rot[i], values[i]), int(cr[i] - start[i]))
+                for i in range(last, len(keys))]
+        c = self.counters
+        c["frames"] += last - first       # lines back to back: '$' .. CR, then LF
+        c["frame_bytes"] += int(cr[last - 1] + 2 - start[first]) - 2 * (last - first)
+        # (a resync, if bytes were lost before, is counted by the first tail line's _accept)
+        samples = _talker_samples(values, keys, bounds)
+        c["samples"] += len(samples)
+        out.extend(samples)
+        for key, value, n in tail:        # they open the next pending cycle
+            self._accept(key, value, n, out)
+        return True
+
+    def _cycle_starts(self, rot: np.ndarray, keys: list[str]) -> list[int]:
+        """Lines that start a new cycle (``_add``'s rule, from the current pending cycle)."""
+        leader = self.cycle_leader
+        if leader is not None:
+            if leader == "HDT":
+                return np.flatnonzero(~rot).tolist()
+            return np.flatnonzero(rot).tolist() if leader == "ROT" else []
+        seen = set(self._seen)
+        bounds = []
+        for i, key in enumerate(keys):
+            if key in seen:
+                bounds.append(i)
+                seen = {key}
+            else:
+                seen.add(key)
+        return bounds
 
     # -- vectorised bulk path ----------------------------------------------------------------
     def feed_arrays(self, data: bytes) -> dict[str, np.ndarray]:
@@ -643,7 +933,8 @@ class OctansNmeaParser:
         _bulk_standard(arr, fr.start[ok], fr.stop[ok], outcome, keys, cols, valid)
         for j in np.flatnonzero(outcome < 0).tolist():
             i = ok[j]
-            res, key, values = self._parse_fields(buf[fr.start[i] + 1:fr.stop[i] - 3])
+            res, key, values = self._parse_fields(
+                buf[fr.start[i] + 1:fr.stop[i] - 3].decode("ascii"))
             outcome[j] = res
             keys[j] = key
             if res == GOOD:
@@ -698,25 +989,34 @@ class OctansNmeaParser:
 
     # -- cycles ------------------------------------------------------------------------------
     def _add(self, key: str, values: dict, out: list) -> None:
-        if self._cycle is not None:
-            leader_rule = self.cycle_leader is not None and key == self.cycle_leader
-            repeat_rule = self.cycle_leader is None and key in self._seen
-            if leader_rule or repeat_rule:
-                out.extend(self._emit())
-        if self._cycle is None:
-            self._cycle = {"flags": [], "extra": {}, "invalid": False, "sentences": []}
+        """A good sentence's handler values into the cycle (after emitting the cycle it ends):
+        a later value overwrites, None sets nothing, flags are kept once in order of arrival."""
         cyc = self._cycle
+        if cyc is not None and (key == self.cycle_leader if self.cycle_leader is not None
+                                else key in self._seen):
+            out.extend(self._emit())
+            cyc = None
+        if cyc is None:
+            cyc = self._cycle = {"flags": [], "extra": {}, "invalid": False, "sentences": []}
         self._seen.add(key)
         cyc["sentences"].append(key)
         for name, value in values.items():
-            if name == "flags":
-                cyc["flags"].extend(f for f in value if f not in cyc["flags"])
-            elif name == "extra":
-                cyc["extra"].update({k: v for k, v in value.items() if v is not None})
-            elif name == "invalid":
-                cyc["invalid"] |= value
-            elif value is not None:
+            if value is None:
+                continue
+            if name not in _MERGED:
                 cyc[name] = value
+            elif name == "extra":
+                extra = cyc["extra"]
+                for k, v in value.items():
+                    if v is not None:
+                        extra[k] = v
+            elif name == "flags":
+                flags = cyc["flags"]
+                for flag in value:
+                    if flag not in flags:
+                        flags.append(flag)
+            else:
+                cyc["invalid"] |= value
 
     def _emit(self) -> list[AttitudeSample]:
         cyc = self._cycle
@@ -724,15 +1024,71 @@ class OctansNmeaParser:
             return []
         self._cycle = None
         self._seen = set()
-        flags = cyc.pop("flags")
-        extra = cyc.pop("extra")
-        extra["sentences"] = cyc.pop("sentences")
-        valid = not cyc.pop("invalid")
-        sample = AttitudeSample(valid=valid, flags=tuple(flags), extra=extra, **cyc)
+        sample = _cycle_sample(cyc)
         self.counters["samples"] += 1
-        if not valid:
+        if not sample.valid:
             self.counters["invalid"] += 1
         return [sample]
+
+
+_MERGED = frozenset(("extra", "flags", "invalid"))
+
+
+def _cycle_sample(cyc: dict) -> AttitudeSample:
+    flags = cyc.pop("flags")
+    extra = cyc.pop("extra")
+    extra["sentences"] = cyc.pop("sentences")
+    valid = not cyc.pop("invalid")
+    return AttitudeSample(valid=valid, flags=tuple(flags), extra=extra, **cyc)
+
+
+def _sample_maker(*given: str):
+    """A function (*given values) -> AttitudeSample equal to ``AttitudeSample(**given)``
+    (every other field at its default), that allocates the object and stores its slots
+    itself: 190 ns against 350 ns for the class call with all fields by position, on a line
+    run once per cycle. Generated from the dataclass fields, so it follows the class; a class that
+    is not a plain slots dataclass (``__post_init__``, no slots) gets the class call."""
+    fields = dataclasses.fields(AttitudeSample)
+    if hasattr(AttitudeSample, "__post_init__") or not hasattr(AttitudeSample, "__slots__"):
+        return lambda *values: AttitudeSample(**dict(zip(given, values)))
+    env = {"_new": object.__new__, "_cls": AttitudeSample}
+    body = []
+    for f in fields:
+        if f.name in given:
+            value = f.name
+        elif f.default in (None, True, False) or (type(f.default) is tuple and not f.default):
+            value = repr(f.default)       # a constant: cheaper than a global
+        elif f.default is not dataclasses.MISSING:
+            env["_default_" + f.name] = f.default
+            value = "_default_" + f.name
+        else:
+            env["_factory_" + f.name] = f.default_factory
+            value = f"_factory_{f.name}()"
+        body.append(f"    sample.{f.name} = {value}\n")
+    exec(f"def make({', '.join(given)}):\n    sample = _new(_cls)\n{''.join(body)}"
+         f"    return sample\n", env)
+    return env["make"]
+
+
+_heading_sample = _sample_maker("heading_true_deg", "extra")
+
+
+def _talker_samples(values: list, keys: list[str], bounds: list[int]) -> list[AttitudeSample]:
+    """The cycles [bounds[j], bounds[j + 1]) of good HDT/ROT lines as ``_add`` and
+    ``_cycle_sample`` build them: heading from the cycle's last HDT, extra rate_of_turn_dpm
+    from its last ROT, then extra sentences.
+
+    Such a cycle is its first line then only lines of the other type (a line of the first
+    one's type starts the next cycle, by the leader rule as by the repeat rule), so the last
+    of each type is the first line or the cycle's last line.
+    """
+    make = _heading_sample
+    return [(make(values[a], {"sentences": keys[a:b]} if b - a == 1 else
+                  {"rate_of_turn_dpm": values[b - 1], "sentences": keys[a:b]})
+             if keys[a] == "HDT" else
+             make(None if b - a == 1 else values[b - 1],
+                  {"rate_of_turn_dpm": values[a], "sentences": keys[a:b]}))
+            for a, b in zip(bounds, bounds[1:])]
 
 
 def parse_sentence(line: bytes | str, product: str = "octans") -> AttitudeSample | None:

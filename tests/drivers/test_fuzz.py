@@ -164,6 +164,8 @@ def test_any_chunking_gives_the_same_result(name, mutations, cuts):
 class _Recorder(OctansNmeaParser):
     """The streaming parser, recording every good sentence's key and values."""
 
+    column_min_bytes = 1 << 62   # line by line: the HDT/ROT column path builds cycles directly
+
     def __init__(self, **kw):
         super().__init__(**kw)
         self.seen = []

@@ -139,6 +139,25 @@ def test_phinf_tables_selectable():
     assert not one(sentence("PHINF,04000000"), "phins").valid   # HRP_INVALID
 
 
+def test_hex_fields_are_one_to_eight_digits():
+    parser = OctansNmeaParser(product="phins")
+    for bad in ("PIXSE,STATUS,000000001,0", "PIXSE,STATUS,,0", "PIXSE,ALGSTS,+1,0",
+                "PIXSE,ALGSTS,0x1,0", "PIXSE,STATUS, 1,0", "PHINF,0000_007"):
+        parser.feed(sentence(bad))
+    parser.feed(sentence("PIXSE,STATUS,0000000A,f"))
+    s, = parser.flush()
+    assert parser.counters["field_errors"] == 6
+    assert s.extra["pixse_status"] == (10, 15)
+
+
+def test_flags_kept_once_per_cycle_in_order_of_arrival():
+    parser = OctansNmeaParser(cycle_leader="HDT")
+    parser.feed(sentence("HEHDT,1.0,T") + sentence("HEROT,1.0,V") + sentence("HETHS,1.0,V")
+                + sentence("HEROT,2.0,V") + sentence("HETHS,2.0,V"))
+    s, = parser.flush()
+    assert s.flags == ("rot_invalid", "ths_heading_invalid") and not s.valid
+
+
 def test_phoct_status_letters_make_invalid():
     line = (b"$PHOCT,01,000201.000,E,00,356.592,E,+000.225,E,+00.039,E,+00.023,T,+00.023,"
             b"+00.016,+00.003,+00.002,-00.001,+00.000,+0001.96*04")
