@@ -19,6 +19,13 @@ that differs from the copy already held for the same counter and ID is another s
 counter cycle later), never merged; with receive timestamps a silence longer than half a
 counter cycle drops every open set; without them, after a run of late parts (two samples' worth
 of frames, nothing else between) the next one restarts the window.
+
+Samples come out in increasing (unwrapped) counter order, never in completion order: a completed
+sample waits while any older counter of the window is still unresolved (an open set that may
+still complete, or a counter skipped by the head whose frames may still come late) until that
+completes or the ``max_pending`` rule drops it. Sample u is therefore emitted at the latest on
+the first frame of counter u + max_pending - 1, i.e. (max_pending - 1) sample periods after
+sample u (35 ms at the defaults 8 and 200 Hz), or at ``flush()``.
 """
 from __future__ import annotations
 
@@ -110,9 +117,12 @@ class ImuCanParser(ByteFramer):
         # Every set is keyed by its unwrapped counter. _head: the newest unwrapped counter seen.
         self._head: int | None = None
         self._pending: dict[int, dict[int, dict]] = {}   # open sets: unwrapped -> {id: values}
-        self._done: dict[int, dict[int, dict]] = {}      # emitted sets still in the window
+        self._ready: dict[int, dict[int, dict]] = {}     # complete, held for an older counter
+        self._done: dict[int, dict[int, dict]] = {}      # complete sets (held or emitted) in the window
         self._emitted: int | None = None                  # newest unwrapped counter emitted
-        self._holes: set[int] = set()    # counted missing, still in the window (may come late)
+        # The oldest counter not yet resolved: everything below it was emitted or dropped,
+        # and samples come out from here in counter order (a set may only open at or above it).
+        self._next: int | None = None
         self._last_t: float | None = None                 # receive time of the last frame
         self._stale_run = 0                               # consecutive late parts
         # A silence this long (receive timestamps) cannot be told apart from wraps by counter.
@@ -218,31 +228,43 @@ class ImuCanParser(ByteFramer):
             c["framing_errors"] += 1
             return
         c["frames"] += 1
-        u = self._place(int(values[self.map["counter"]]) % self.counter_modulus, timestamp)
+        u = self._place(int(values[self.map["counter"]]) % self.counter_modulus, timestamp, out)
         if u is None:
             return
         parts = self._pending.get(u)
         if parts is None:
             held = self._done.get(u)
-            if held is not None:             # that set was emitted: every ID is in it
+            if held is not None:             # that set is complete: every ID is in it
                 if held[arb] == values:      # a late copy of one of its parts
                     c["duplicate_parts"] += 1
                     return
-                u = self._next_cycle(u)      # same counter, other data: another sample
+                u = self._next_cycle(u, out)  # same counter, other data: another sample
+            elif u < self._next:
+                if self._emitted is not None:
+                    # older than a sample already emitted (possible only after a restart of
+                    # the window or a flush): it can never come out in order
+                    c["late_parts"] += 1
+                    return
+                self._next = u               # nothing emitted yet: it may still come first
             parts = self._pending[u] = {}
         elif arb in parts:
             if parts[arb] == values:
                 c["duplicate_parts"] += 1
                 return
-            u = self._next_cycle(u)          # never merged into the held set: it is dropped
+            u = self._next_cycle(u, out)     # never merged into the held set: it is dropped
             parts = self._pending[u] = {}
         parts[arb] = values
         if len(parts) == self._n_parts:
             del self._pending[u]
             self._done[u] = parts
-            out.append(self._sample(u, parts, timestamp))
+            if u == self._next and not self._ready:   # in order, nothing held: out now
+                self._next = u + 1
+                out.append(self._sample(u, parts))
+            else:
+                self._ready[u] = parts
+                self._release(out)
 
-    def _place(self, counter: int, timestamp) -> int | None:
+    def _place(self, counter: int, timestamp, out: list) -> int | None:
         """Unwrapped counter of the set a frame with this counter belongs to (None: a late
         part, dropped); moves the head."""
         head = self._head
@@ -255,10 +277,10 @@ class ImuCanParser(ByteFramer):
                 step = (counter - head) % m
                 wraps = max(0, round(((timestamp - last) / self.dt - step) / m))
                 self._stale_run = 0
-                self._advance(head + (step + wraps * m or m), retire_all=True)
+                self._advance(head + (step + wraps * m or m), out, retire_all=True)
                 return self._head
         if head is None:
-            self._head = counter
+            self._head = self._next = counter
             return counter
         m = self.counter_modulus
         ahead = (counter - head) % m
@@ -267,7 +289,7 @@ class ImuCanParser(ByteFramer):
             return head - (m - ahead) % m
         if ahead <= m // 2:                               # newer (serial-number arithmetic)
             self._stale_run = 0
-            self._advance(head + ahead)
+            self._advance(head + ahead, out)
             return self._head
         # Older than the window: a late part of a set already dropped or emitted. A run of
         # them (two samples' worth, no other frame between) means the head is wrong: an outage
@@ -277,58 +299,82 @@ class ImuCanParser(ByteFramer):
             self.counters["late_parts"] += 1
             return None
         self._stale_run = 0
-        self._advance(head + ahead, retire_all=True)
+        self._advance(head + ahead, out, retire_all=True)
         return self._head
 
-    def _next_cycle(self, u: int) -> int:
+    def _next_cycle(self, u: int, out: list) -> int:
         """A part already held for counter ``u`` came again with other data: it starts the
         sample one counter cycle after ``u`` (the held set is dropped as incomplete)."""
-        self._advance(u + self.counter_modulus)
+        self._advance(u + self.counter_modulus, out)
         return self._head
 
-    def _advance(self, head: int, retire_all: bool = False) -> None:
-        """Move the head; sets ``max_pending`` or more behind it leave the window."""
+    def _advance(self, head: int, out: list, retire_all: bool = False) -> None:
+        """Move the head; sets ``max_pending`` or more behind it leave the window (every set
+        with ``retire_all``: the window starts again at ``head``). Samples they held back are
+        emitted, in counter order."""
         self._head = head
         limit = head - self.max_pending
+        if retire_all:
+            ready = self._ready
+            for u in sorted(ready):          # complete: out first, older than anything new
+                out.append(self._sample(u, ready[u]))
+            ready.clear()
+            self.counters["incomplete_sets"] += len(self._pending)
+            self._pending.clear()
+            self._done.clear()
+            self._next = head
+            return
         if self._pending:
-            old = [u for u in self._pending if retire_all or u <= limit]
+            old = [u for u in self._pending if u <= limit]
             for u in old:
                 del self._pending[u]
             self.counters["incomplete_sets"] += len(old)
         if self._done:
-            for u in [u for u in self._done if retire_all or u <= limit]:
+            for u in [u for u in self._done if u <= limit]:
                 del self._done[u]
-        if self._holes:
-            self._holes = set() if retire_all else {h for h in self._holes if h >= limit}
+        self._release(out)
+
+    def _release(self, out: list) -> None:
+        """Emit the complete sets that no older unresolved counter holds back, in counter
+        order. A counter is resolved once emitted or ``max_pending`` behind the head
+        (dropped); an open set or a counter not seen yet inside the window holds back every
+        newer sample."""
+        limit = self._head - self.max_pending
+        ready, nxt = self._ready, self._next
+        while ready:
+            if nxt in ready:
+                out.append(self._sample(nxt, ready.pop(nxt)))
+                nxt += 1
+            elif nxt <= limit:               # dropped or never seen: skip to what is left
+                nxt = min(min(ready), limit + 1)
+            else:
+                break                        # nxt may still complete or come late: wait
+        self._next = max(nxt, limit + 1)
 
     def _count_gap(self, u: int) -> None:
-        """sequence_gaps / missing_frames between emitted samples. A sample emitted after a
-        newer one (its last frame came late) fills the gap counted before: taken back."""
-        c, last = self.counters, self._emitted
-        if last is None or u > last:
-            if last is not None and u - last > 1:
-                c["sequence_gaps"] += 1
-                c["missing_frames"] += u - last - 1
-                self._holes.update(range(max(last + 1, self._head - self.max_pending), u))
-            self._emitted = u
-        elif u in self._holes:
-            holes = self._holes
-            holes.discard(u)
-            c["missing_frames"] -= 1
-            left, right = u - 1 in holes, u + 1 in holes
-            if not left and not right:
-                c["sequence_gaps"] -= 1          # the whole gap was this sample
-            elif left and right:
-                c["sequence_gaps"] += 1          # one gap split in two
+        """sequence_gaps / missing_frames between consecutive emitted samples (in counter
+        order, so a gap is final when counted)."""
+        last = self._emitted
+        if last is not None and u - last > 1:
+            self.counters["sequence_gaps"] += 1
+            self.counters["missing_frames"] += u - last - 1
+        self._emitted = u
 
     def flush(self) -> list:
-        """End of stream: remaining records are parsed, sets still open count as incomplete."""
+        """End of stream: remaining records are parsed, the complete sets still held are
+        emitted in counter order, sets still open count as incomplete."""
         out = super().flush()
+        ready = self._ready
+        for u in sorted(ready):
+            out.append(self._sample(u, ready[u]))
+        ready.clear()
         self.counters["incomplete_sets"] += len(self._pending)
         self._pending.clear()
+        if self._head is not None:
+            self._next = self._head + 1      # everything seen is resolved
         return out
 
-    def _sample(self, u: int, parts: dict, timestamp) -> ImuSample:
+    def _sample(self, u: int, parts: dict) -> ImuSample:
         values: dict = {}
         for v in parts.values():
             values.update(v)
@@ -345,7 +391,7 @@ class ImuCanParser(ByteFramer):
             raw = int(values[m["time_us"]]) & 0xFFFFFFFF
             if self._time_last is None:
                 self._time_us = raw
-            else:                       # signed step: a sample emitted late steps back
+            else:                       # signed step (samples come in counter order)
                 step = (raw - self._time_last) & 0xFFFFFFFF
                 self._time_us += step - (1 << 32) if step >= 1 << 31 else step
             self._time_last = raw

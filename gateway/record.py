@@ -8,7 +8,9 @@ lose data. The capture is what `run` with `[record] path` writes minus the `out/
 
 SIGTERM or SIGINT (or `--duration`) stops the links, then closes the writer, so the file ends
 with its summary and footer. Exit 0 on a clean stop, 2 on a configuration error, 1 when the
-writer failed (e.g. a full disk; the records before the failure stay readable).
+writer failed (e.g. a full disk; the records before the failure stay readable). Everything
+that can raise a configuration error (parsers, engine, the device links) is built before the
+writer creates the output, so exit 2 leaves no file.
 """
 from __future__ import annotations
 
@@ -22,15 +24,30 @@ from gateway.config import ConfigError, load_config
 
 
 class Recorder:
-    """The links of a configuration feeding one CaptureWriter."""
+    """The links of a configuration feeding one CaptureWriter.
 
-    def __init__(self, cfg, writer, openers: dict | None = None):
+    The device tasks are built first, without a writer: building one checks the device's link
+    configuration (e.g. CAN FD on slcan raises ConfigError), so a configuration error is known
+    before the writer creates the output file. ``attach(writer)`` then connects the links to it
+    (``writer`` given to the constructor does both at once)."""
+
+    def __init__(self, cfg, writer=None, openers: dict | None = None):
         from gateway.transports import DeviceTask
-        self.cfg, self.writer = cfg, writer
-        self.tasks = {}
-        for name, dev in cfg.devices.items():
-            on_data = self._can_handler(dev) if dev.transport == "can" else self._serial_handler(dev)
-            self.tasks[name] = DeviceTask(dev, on_data, opener=(openers or {}).get(name))
+        self.cfg, self.writer = cfg, None
+        self.tasks = {name: DeviceTask(dev, self._unattached, opener=(openers or {}).get(name))
+                      for name, dev in cfg.devices.items()}
+        if writer is not None:
+            self.attach(writer)
+
+    @staticmethod
+    def _unattached(data: bytes, arrival_ns: int) -> None:
+        raise RuntimeError("Recorder: no writer attached")
+
+    def attach(self, writer) -> None:
+        self.writer = writer
+        for name, dev in self.cfg.devices.items():
+            self.tasks[name].on_data = (self._can_handler(dev) if dev.transport == "can"
+                                        else self._serial_handler(dev))
 
     def _serial_handler(self, dev):
         add, name, driver = self.writer.add_serial, dev.name, dev.driver
@@ -49,6 +66,8 @@ class Recorder:
         return on_data
 
     async def run(self, stop: asyncio.Event) -> None:
+        if self.writer is None:
+            raise RuntimeError("Recorder.run: attach a writer first")
         tasks = [asyncio.create_task(t.run(), name=f"record-{n}") for n, t in self.tasks.items()]
         try:
             await stop.wait()
@@ -74,12 +93,15 @@ async def _record(cfg, out: str, duration_s: float | None) -> dict:
         loop.add_signal_handler(sig, stop.set)        # closes the file cleanly
     if duration_s is not None:
         loop.call_later(duration_s, stop.set)
+    # Everything that can raise ConfigError (the device tasks check their links, e.g. CAN FD
+    # on slcan) before the writer creates the file: a configuration error leaves no capture.
+    rec = Recorder(cfg)
     try:
         writer = CaptureWriter(out, cfg.source_text, rotate_bytes=cfg.record.rotate_bytes,
                                rotate_s=cfg.record.rotate_s or None)
     except OSError as exc:
         raise ConfigError(f"--out: cannot write {out!r} ({exc.strerror})") from None
-    rec = Recorder(cfg, writer)
+    rec.attach(writer)
     t0 = time.monotonic()
     try:
         await rec.run(stop)

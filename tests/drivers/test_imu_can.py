@@ -68,10 +68,12 @@ def test_incomplete_sets_gaps_unknown_ids_and_duplicates():
 def test_interleaved_parts_assemble_by_counter():
     enc, parser = ImuCanEncoder(), ImuCanParser()
     a, b = enc.encode(DTHETA, DV, 1), enc.encode((0, 0, 0), (0, 0, 0), 2)
-    out = parser.feed_messages([a[0], b[0], a[1], b[1], b[2], b[3], a[2], a[3]])
-    assert [s.counter for s in out] == [2, 1]
-    assert out[1].dtheta_s == pytest.approx(DTHETA, abs=1e-9)
-    assert out[0].dtheta_s == (0.0, 0.0, 0.0)
+    # 2 completes first but waits for 1 (still open): both come out in counter order
+    assert parser.feed_messages([a[0], b[0], a[1], b[1], b[2], b[3]]) == []
+    out = parser.feed_messages([a[2], a[3]])
+    assert [s.counter for s in out] == [1, 2]
+    assert out[0].dtheta_s == pytest.approx(DTHETA, abs=1e-9)
+    assert out[1].dtheta_s == (0.0, 0.0, 0.0)
 
 
 def test_status_flags_invalidate():
@@ -273,14 +275,17 @@ def test_two_consecutive_samples_interleaved_give_both(k0):
             assert c["missing_frames"] == 0 and c["sequence_gaps"] == 0, (order, ks)
 
 
-def test_late_sample_fills_the_gap_it_was_counted_in():
+def test_late_sample_comes_out_in_order_and_only_real_gaps_count():
     truth = _truth(8, seed=5)
     enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
     p = {s["k"]: _frames(enc, s) for s in truth}
-    # 0, 1, then 3 before 2's last frame (2 emitted late), 4 lost, 5..7; 2 and 4 were a gap
+    # 0, 1, then 3 before 2's last frame (3 waits for 2), 4 lost, 5..7 (wait for 4: the
+    # window still holds it, it could come late; flush ends the wait); only 4 is a gap
     frames = p[0] + p[1] + p[2][:3] + p[3] + p[2][3:] + p[5] + p[6] + p[7]
     out = parser.feed_messages(frames)
-    assert [s.counter for s in out] == [0, 1, 3, 2, 5, 6, 7]
+    assert [s.counter for s in out] == [0, 1, 2, 3]
+    out += parser.flush()
+    assert [s.counter for s in out] == [0, 1, 2, 3, 5, 6, 7]
     _check_samples(out, truth, parser)
     c = parser.counters
     assert c["missing_frames"] == 1 and c["sequence_gaps"] == 1 and c["incomplete_sets"] == 0
@@ -366,7 +371,7 @@ def test_fd_counter_wraps_at_65536_with_late_frames():
     del frames[8]                                        # 65538 (counter 2) lost
     out = _feed(parser, frames, "records")
     ks = [round(s.t_sensor / DT) for s in out]           # t_sensor from TimeUs
-    assert ks == [65530, 65531, 65532, 65534, 65533, 65535, 65536, 65537, 65539, 65540, 65541]
+    assert ks == [65530, 65531, 65532, 65533, 65534, 65535, 65536, 65537, 65539, 65540, 65541]
     _check_samples(out, truth, parser, lsb_angle=1e-10, lsb_vel=1e-9)
     c = parser.counters
     assert c["missing_frames"] == 1 and c["sequence_gaps"] == 1 and c["incomplete_sets"] == 0
@@ -401,3 +406,161 @@ def test_outage_over_half_a_cycle_without_times_restarts_the_window(outage):
     c = parser.counters
     assert c["late_parts"] == 8 and c["incomplete_sets"] == 1
     assert c["missing_frames"] == first - 20 and c["sequence_gaps"] == 1
+
+
+# -- emission in counter order: held samples, latency bound, the gateway's timeline -----------
+
+def _arrivals(frames, per_sample):
+    """Receive time (s) of each frame: frames go out evenly within their position's period,
+    so a frame moved later in the stream arrives later (as on a bus)."""
+    return [(i // per_sample + (i % per_sample) / per_sample) * DT for i in range(len(frames))]
+
+
+def _reordered(parts, n, depth_of):
+    """Frames of samples 0..n-1 in order, except that the last frame of every k in depth_of
+    comes right after all frames of k + depth_of[k]."""
+    keyed = []
+    for k in range(n):
+        for i, f in enumerate(parts[k]):
+            late = i == len(parts[k]) - 1 and k in depth_of
+            keyed.append(((k + depth_of[k] + 0.5) if late else k, i, f))
+    return [f for *_, f in sorted(keyed, key=lambda x: (x[0], x[1]))]
+
+
+@pytest.mark.parametrize("variant", ["classic", "fd"])
+@pytest.mark.parametrize("path", ["messages", "records"])
+def test_late_last_frame_samples_come_out_in_counter_order_and_time_cleanly(variant, path):
+    """The last frame of sample k after all frames of k + 1, or of k + 1 and k + 2 (FD: the
+    one frame), often and across the counter wraps: every sample comes out once, in strictly
+    increasing counter order, equal to the encoded one, and the gateway's ImuTimeline fed with
+    them (at the arrival of the frame that released each) has no gap, jump or recovered wrap."""
+    from gateway.timesync import ImuTimeline
+    rng = __import__("numpy").random.default_rng(21 if variant == "classic" else 22)
+    n = 1200                                       # classic: 4.7 counter cycles
+    start = 0 if variant == "classic" else 65536 - 600     # fd: across the 16-bit wrap
+    truth = _truth(n, seed=13, start=start)
+    enc, parser = ImuCanEncoder(RATE, variant=variant), ImuCanParser(RATE, variant=variant)
+    m = parser.counter_modulus
+    parts = {s["k"] - start: [(s["k"], *f) for f in _frames(enc, s)] for s in truth}
+    depth_of = {k: int(rng.integers(1, 3)) for k in range(n - 3) if rng.random() < 0.25}
+    for k in range(n - 3):                         # and at every wrap
+        if (k + start) % m in (m - 2, m - 1, 0):
+            depth_of[k] = 2 if (k + start) % m == m - 1 else 1
+    frames = _reordered(parts, n, depth_of)
+    per = len(parts[0])
+    times = _arrivals(frames, per)
+    out, released_at = [], []
+    for (k, a, d, fd), t in zip(frames, times):
+        if path == "messages":
+            got = parser.feed_messages([(a, d, fd, t)])
+        else:
+            got = parser.feed(encode_raw_record(a, d, fd))
+        out += got
+        released_at += [t] * len(got)
+    tail = parser.flush()
+    assert tail == []                              # nothing left waiting: the last is in order
+    lsb = (1e-9, 1e-8) if variant == "classic" else (1e-10, 1e-9)
+    ks = _check_samples(out, truth, parser, *lsb)
+    assert ks == list(range(start, start + n))     # every one, strictly increasing
+    assert [s.counter for s in out] == [(start + i) % m for i in range(n)]
+    for s in out:
+        assert s.valid and s.dt == DT and not s.converted_from_rate
+        assert s.extra["sample_interval_s"] == pytest.approx(DT)
+    c = parser.counters
+    assert c["samples"] == n and c["frames"] == len(frames)
+    for key in ("incomplete_sets", "missing_frames", "sequence_gaps", "late_parts",
+                "duplicate_parts", "decode_errors", "unknown_ids"):
+        assert c[key] == 0, key
+    # held samples: never more than max_pending - 1 periods after their own last frame
+    last_frame = {}
+    for (k, *_), t in zip(frames, times):
+        last_frame[k] = t
+    held = [t - last_frame[start + i] for i, t in enumerate(released_at)]
+    assert max(held) <= (parser.max_pending - 1) * DT + 1e-12
+    assert max(held) > 0                           # some were held (the late ones' successors)
+
+    timeline = ImuTimeline(RATE, m)
+    placed = [timeline.place(round(t * 1e9), s.counter, s.t_sensor)
+              for s, t in zip(out, released_at)]
+    assert None not in placed
+    assert all(b > a for a, b in zip(placed, placed[1:]))
+    tc = timeline.clock.counters
+    assert tc["gaps"] == tc["clock_jumps"] == tc["wraps_recovered"] == tc["duplicates"] == 0
+    assert timeline.clock.epoch == 0
+    # the control: the same samples with one neighbouring pair in completion order (k + 1
+    # before k, what the parser emitted before) is a forward step of M - 1 periods
+    swapped = out[:100] + [out[101], out[100]] + out[102:200]
+    control = ImuTimeline(RATE, m)
+    for s, t in zip(swapped, released_at):
+        control.place(round(t * 1e9), s.counter, s.t_sensor)
+    assert control.clock.counters["gaps"] + control.clock.counters["clock_jumps"] > 0
+
+
+@pytest.mark.parametrize("max_pending", [1, 2, 8, 16])
+@pytest.mark.parametrize("variant", ["classic", "fd"])
+def test_held_sample_latency_bound_is_max_pending_minus_one_periods(max_pending, variant):
+    """Sample p never completes (classic: its last frame lost; FD: its frame lost, a counter
+    the head skips). Sample u > p waits for p exactly until the first frame of counter
+    p + max_pending (which drops p): sample p + 1 is released on a frame of sample
+    (p + 1) + max_pending - 1, the bound; samples from p + max_pending on are not held."""
+    p, n = 250, 30
+    truth = _truth(n, seed=max_pending, start=p - 5)
+    enc = ImuCanEncoder(RATE, variant=variant)
+    parser = ImuCanParser(RATE, variant=variant, max_pending=max_pending)
+    frames = []
+    for s in truth:
+        f = [(s["k"], *x) for x in _frames(enc, s)]
+        frames += f[:-1] if s["k"] == p else f
+    emitted_on = {}                                # unwrapped k -> sample index of the frame
+    out = []
+    for k, a, d, fd in frames:
+        got = parser.feed(encode_raw_record(a, d, fd))
+        for s in got:
+            emitted_on[round(s.t_sensor / DT)] = k
+        out += got
+    out += parser.flush()
+    lsb = (1e-9, 1e-8) if variant == "classic" else (1e-10, 1e-9)
+    ks = _check_samples(out, truth, parser, *lsb)
+    assert ks == [k for k in range(p - 5, p - 5 + n) if k != p]
+    for u in ks:
+        if p < u < p + max_pending:
+            assert emitted_on[u] == p + max_pending, u       # released when p is dropped
+        else:
+            assert emitted_on[u] == u, u                     # on its own last frame
+        assert emitted_on[u] - u <= max_pending - 1
+    assert emitted_on[p + 1] - (p + 1) == max_pending - 1    # the bound is reached
+    c = parser.counters
+    assert c["incomplete_sets"] == (1 if variant == "classic" else 0)
+    assert c["missing_frames"] == 1 and c["sequence_gaps"] == 1 and c["late_parts"] == 0
+
+
+def test_flush_emits_the_complete_in_order_and_counts_the_open():
+    truth = _truth(8, seed=17, start=252)
+    enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
+    p = {s["k"]: _frames(enc, s) for s in truth}
+    # 252, 253 whole; 254 open (3 frames); 255 and 256 (counter 0) whole, held for 254;
+    # 257 open (1 frame); 258 whole, held
+    frames = p[252] + p[253] + p[254][:3] + p[255] + p[256] + p[257][:1] + p[258]
+    out = parser.feed_messages(frames)
+    assert [round(s.t_sensor / DT) for s in out] == [252, 253]
+    out += parser.flush()
+    assert _check_samples(out, truth, parser) == [252, 253, 255, 256, 258]
+    assert [s.counter for s in out] == [252, 253, 255, 0, 2]
+    c = parser.counters
+    assert c["incomplete_sets"] == 2 and c["missing_frames"] == 2 and c["sequence_gaps"] == 2
+    assert c["samples"] == 5 and c["late_parts"] == 0
+    # a frame of a flushed set afterwards cannot come out in order: a late part
+    assert parser.feed_messages(p[254][3:]) == [] and parser.counters["late_parts"] == 1
+
+
+def test_first_samples_wait_for_an_older_counter_seen_before_any_emission():
+    """At the start of a stream the first frame seen may be of k + 1: an older counter that
+    shows up before anything is emitted still comes out first."""
+    truth = _truth(4, seed=18)
+    enc, parser = ImuCanEncoder(RATE), ImuCanParser(RATE)
+    p = {s["k"]: _frames(enc, s) for s in truth}
+    frames = p[1][:3] + p[0][:2] + p[1][3:] + p[0][2:] + p[2] + p[3]
+    out = parser.feed_messages(frames)
+    assert _check_samples(out, truth, parser) == [0, 1, 2, 3]
+    c = parser.counters
+    assert c["missing_frames"] == c["sequence_gaps"] == c["late_parts"] == 0

@@ -278,3 +278,37 @@ def test_record_configuration_errors_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "gateway", "record", "--config", str(cfg)], cwd=REPO,
                        capture_output=True, text=True, timeout=20)
     assert r.returncode == 2 and "--out" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_record_device_configuration_error_exits_2_and_leaves_no_file(tmp_path):
+    """A CAN FD device on slcan fails when its link is built (gateway.transports): that check
+    runs before the capture writer opens the output, so exit 2 leaves no file behind, also
+    with [record] path and rotated names."""
+    can_imu = f"""
+[site]
+latitude_deg = 43.1
+longitude_deg = 5.9
+
+[devices.imu]
+role = "imu"
+driver = "imu-can"
+transport = "can"
+port = "{tmp_path / 'ttyACM-none'}"
+can_interface = "slcan"
+rate_hz = 200
+driver_options = {{ variant = "fd" }}
+
+[zenoh]
+prefix = "rec/gw"
+"""
+    cfg = tmp_path / "fd-slcan.toml"
+    for extra, args in (("", ["--out", str(tmp_path / "x.mcap")]),
+                        (f'[record]\npath = "{tmp_path / "y.mcap"}"\nrotate_s = 600\n', [])):
+        cfg.write_text(can_imu + extra)
+        r = subprocess.run([sys.executable, "-m", "gateway", "record", "--config", str(cfg), *args],
+                           cwd=REPO, capture_output=True, text=True, timeout=20)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.startswith('polar-gateway: devices.imu.can_interface: "slcan" cannot open '
+                                   'CAN FD'), r.stderr
+        assert r.stderr.count("\n") == 1 and r.stdout == ""
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["fd-slcan.toml"]   # no capture
