@@ -38,9 +38,12 @@ def fail(message: str, code: int = EXIT_FAIL) -> int:
 
 def cmd_run(args) -> int:
     from gateway.pipeline import build_parsers, make_engine
+    from gateway.transports import check_device
     cfg = load_config(args.config)
     parsers = build_parsers(cfg)
     engine = make_engine(cfg)
+    for dev in cfg.devices.values():     # before a recorder file or a session is opened
+        check_device(dev)
     return asyncio.run(_serve(cfg, parsers, engine))
 
 

@@ -128,8 +128,9 @@ class DeviceRunner:
         self.counters = {"samples": 0, "invalid": 0, "no_time": 0, "published": 0,
                          "parser_errors": 0}
         self.last_sample_mono: float | None = None
-        self.task = DeviceTask(dev, self.on_data, opener=pipeline.openers.get(dev.name),
-                               on_state=self._on_link_state)
+        # a replay opens no link: its devices' interfaces need not exist (nor be checked)
+        opener = pipeline.openers.get(dev.name) or (_no_link if pipeline.replay else None)
+        self.task = DeviceTask(dev, self.on_data, opener=opener, on_state=self._on_link_state)
         self._n = 0
         # NMEA: the parser closes a cycle only when the next one starts, a period late; the
         # end of a burst (a quiet quarter period) closes it at the arrival of its last bytes
@@ -598,6 +599,10 @@ class Pipeline:
         await asyncio.gather(*tasks, return_exceptions=True)
         if self.worker is not None:
             await asyncio.to_thread(self.worker.stop)
+
+
+async def _no_link(dev: DeviceConfig):
+    raise RuntimeError(f"device {dev.name}: a replay opens no link")
 
 
 def _name_os_thread(name: bytes) -> None:

@@ -223,6 +223,13 @@ OPENERS: dict[str, Callable[[DeviceConfig], Awaitable[Link]]] = {
 }
 
 
+def check_device(dev: DeviceConfig) -> None:
+    """ConfigError now (exit 2) for what opening the link would only find out later: CAN FD
+    on an interface without it. `run` checks before it opens a recorder or a session."""
+    if dev.transport == "can" and dev.can_interface not in CAN_FD_INTERFACES:
+        can_bus_kwargs(dev)
+
+
 # ---------------------------------------------------------------- the device task
 
 class DeviceTask:
@@ -234,8 +241,8 @@ class DeviceTask:
         self.dev = dev
         self.on_data = on_data
         self.on_state = on_state
-        if opener is None and dev.transport == "can" and dev.can_interface not in CAN_FD_INTERFACES:
-            can_bus_kwargs(dev)    # CAN FD on an interface without it: ConfigError now (exit 2)
+        if opener is None:
+            check_device(dev)
         self.opener = opener or OPENERS[dev.transport]
         self.state = "connecting"
         self.state_since = time.monotonic()

@@ -312,3 +312,9 @@ prefix = "rec/gw"
                                    'CAN FD'), r.stderr
         assert r.stderr.count("\n") == 1 and r.stdout == ""
         assert sorted(p.name for p in tmp_path.iterdir()) == ["fd-slcan.toml"]   # no capture
+    # run: checked before its recorder or its Zenoh session opens
+    cfg.write_text(can_imu + f'[record]\npath = "{tmp_path / "z.mcap"}"\n')
+    r = subprocess.run([sys.executable, "-m", "gateway", "run", "--config", str(cfg)],
+                       cwd=REPO, capture_output=True, text=True, timeout=20)
+    assert r.returncode == 2 and "cannot open CAN FD" in r.stderr and r.stderr.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fd-slcan.toml"]
