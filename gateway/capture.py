@@ -653,6 +653,12 @@ def _read_summary(path: Path) -> _Found | None:
     """Channels and metadata from the summary of a complete file; None if there is none."""
     try:
         with open(path, "rb") as f:
+            # mcap's reader takes the footer without the closing magic: a file whose last
+            # bytes were lost or zeroed (power cut) is not complete, whatever its footer says
+            f.seek(-len(MCAP_MAGIC), os.SEEK_END)
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                return None
+            f.seek(0)
             reader = SeekingReader(f)
             summary = reader.get_summary()
             if summary is None or not summary.chunk_indexes:

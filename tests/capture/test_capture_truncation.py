@@ -162,3 +162,12 @@ def test_streaming_fallback_gives_what_the_indexed_reader_gives(tmp_path, mixed_
     assert capture.truncated
     assert list(capture.records()) == indexed
     assert [r.log_time_ns for r in indexed] != [a["log_time_ns"] for _, a in mixed_records]
+
+
+def test_a_zeroed_last_byte_is_a_cut_not_a_complete_file(tmp_path, chunked_capture):
+    """The footer and summary are intact but the closing magic is not (hypothesis found it:
+    a cut at the last byte, then one zero byte): truncated, every record still read."""
+    path, data, records, ends = chunked_capture
+    capture, got = read_cut(tmp_path, data, len(data) - 1, b"\0")
+    assert capture.truncated
+    assert got == records

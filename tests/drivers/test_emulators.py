@@ -98,8 +98,10 @@ def test_can_emulator_on_virtual_bus_with_faults():
     out = []
     while (msg := rx.recv(timeout=0.1)) is not None:
         out += parser.feed_message(msg)
+    out += parser.flush()        # the stream ended: samples held behind a lost one come out
     rx.shutdown()
     assert len(out) == 200 - faults.counts["dropped"]
+    assert [s.counter for s in out] == sorted(s.counter for s in out)
     assert parser.counters["unknown_ids"] == faults.counts["garbage_bursts"]
     got = {s.counter: s.dtheta_s for s in out}
     k = next(iter(got))
