@@ -34,7 +34,19 @@ def devices(tmp_path):
     devs.stop()
 
 
-async def test_accelerated_alignment_publishes_states_and_result(devices, port, client):
+@pytest.fixture
+def devices_5x(tmp_path):
+    # An accelerated run multiplies host scheduling jitter on the data timeline by its speed:
+    # at 10x, a CI machine short of CPU delayed OCTANS reads by tens of ms of wall time, i.e.
+    # hundreds of ms of data on a rocking base; most references were then gated and the result
+    # was 12 sigma off in roll (0.12 deg). 5x keeps the test about accuracy, not about the host.
+    devs = PtyDevices(tmp_path, seed=2, speed=5.0)
+    yield devs
+    devs.stop()
+
+
+async def test_accelerated_alignment_publishes_states_and_result(devices_5x, port, client):
+    devices = devices_5x
     cfg = parse_config_text(config_text(devices, port, coarse_s=10, fine_s=300))
     with ZenohIO(cfg.zenoh) as zio:
         c = client(port)
@@ -44,12 +56,12 @@ async def test_accelerated_alignment_publishes_states_and_result(devices, port, 
             with lock:
                 got.append((str(s.key_expr), json.loads(s.payload.to_bytes())))
         sub = c.declare_subscriber("t/gw/**", on)
-        pipe = Pipeline(cfg, zio, make_engine(cfg), time_scale=10.0)
+        pipe = Pipeline(cfg, zio, make_engine(cfg), time_scale=5.0)
         stop = asyncio.Event()
         runner = asyncio.create_task(pipe.run(stop))
         devices.start()
         try:
-            assert await until(lambda: pipe.results, timeout=25.0), (
+            assert await until(lambda: pipe.results, timeout=50.0), (
                 pipe.last_state and (pipe.last_state["phase"], pipe.last_state["reason"],
                                      pipe.last_state["elapsed_s"], pipe.last_state["sigma_deg"]),
                 pipe.engine.counters, pipe.devices["imu"].timeline.clock.stats())
