@@ -12,7 +12,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.mark.parametrize("imu", ["serial", "can"])
 def test_demo_aligns_and_prints_estimate_truth_sigma(imu, port):
-    r = subprocess.run([sys.executable, "-m", "gateway", "demo", "--coarse-s", "20", "--speed", "10",
+    # 5x, not 10x: the speed multiplies host jitter on the data timeline (test_pipeline.py)
+    r = subprocess.run([sys.executable, "-m", "gateway", "demo", "--coarse-s", "20", "--speed", "5",
                         "--imu", imu, "--listen", f"tcp/127.0.0.1:{port}"], cwd=REPO,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr
