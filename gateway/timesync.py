@@ -31,6 +31,12 @@ from itertools import islice
 import numpy as np
 
 NS = 1_000_000_000
+# No device clock runs 0.1 % off the host's (crystals: tens of ppm). A steeper hull edge is not
+# a clock rate but a burst: reads queued while the gateway was not reading (a device's bytes
+# waiting in the serial buffer at open, a stall) arrive at one host time, and their minima lie
+# on a line of slope -1. Taken as the skew, that broke the timeline for good (a 1 s burst at
+# the start: skew -1, a clock jump every few segments, 174 in 100 s).
+MAX_SKEW = 1e-3
 _EXACT_NS = 2 ** 53      # |host_ns - h0| below this: int64 -> float64 is exact, / NS as Python's
 _RUN_MIN = 256           # update_batch: samples per vectorised run (adapts between these)
 _RUN_MAX = 8192
@@ -93,7 +99,7 @@ class ClockModel:
         segs = [s for s in list(self._segments)[:-1] if s.n >= self._min_points]
         if len(segs) >= 3:
             edge = _hull_edge(segs)
-            if edge is not None:
+            if edge is not None and abs(edge) <= MAX_SKEW:
                 self._skew = edge
                 self._fitted = True
         self._offset = min(s.d - self._skew * s.u for s in self._segments)
@@ -363,7 +369,7 @@ class ClockModel:
                     hull.push(completed)
             if len(hull.win) >= 3:
                 edge = hull.edge()
-                if edge is not None:
+                if edge is not None and abs(edge) <= MAX_SKEW:     # as _fit
                     self._skew = edge
                     self._fitted = True
             sk = self._skew

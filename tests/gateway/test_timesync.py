@@ -1,6 +1,8 @@
 """Clock model: jitter removed, wraps and gaps survived, jumps re-anchored; measured vs truth."""
 import random
 
+import pytest
+
 from gateway.timesync import (NS, ClockModel, ImuTimeline, ReferenceTimeline, measure_pty,
                               measure_synthetic)
 
@@ -128,3 +130,27 @@ def test_real_pty_arrivals():
     assert r["settled"]["n"] > 300
     assert r["counters"]["clock_jumps"] == 0 and r["counters"]["missing_samples"] == 0
     assert r["settled"]["p99_us"] < 2000, r
+
+
+@pytest.mark.parametrize("burst_s", [0.3, 1.0, 3.0])
+def test_a_burst_at_the_start_is_not_taken_for_a_clock_rate(burst_s):
+    """Bytes waiting in the serial buffer at open reach the gateway at one host time: their
+    segment minima lie on a line of slope -1. Taken as the skew, that broke the timeline for
+    good (skew -1e6 ppm, a clock jump every few segments). Now: no jump, 5 ms steps, and the
+    true 40 ppm skew found once the live samples fill the window."""
+    import numpy as np
+    from gateway.timesync import ImuTimeline
+    ns, h0, skew = 10**9, 1_700_000_000 * 10**9, 40e-6
+    n_burst = int(burst_s * 200)
+    arrival = [h0] * n_burst + [h0 + round((k - n_burst + 1) * 0.005 * (1 + skew) * ns) + 100_000
+                                for k in range(n_burst, n_burst + 12000)]
+    counter = [k % 256 for k in range(len(arrival))]
+    each, batch = ImuTimeline(200.0, 256), ImuTimeline(200.0, 256)
+    t = [each.place(a, c, None) for a, c in zip(arrival, counter)]
+    tb, ok = batch.place_batch(np.array(arrival, np.int64), np.array(counter, np.int64))
+    assert ok.all() and tb.tolist() == t                      # the batch path agrees, bit for bit
+    st = each.clock.stats()
+    assert st["clock_jumps"] == 0 and st["epoch"] == 0
+    steps = np.diff(np.array(t[-2000:], np.int64))
+    assert np.all(np.abs(steps - 5_000_200) <= 2), (steps.min(), steps.max())
+    assert abs(st["skew_ppm"] - 40.0) < 2.0, st
