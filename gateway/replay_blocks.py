@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 from collections import deque
+from typing import NamedTuple
 
 import numpy as np
 
@@ -48,6 +49,16 @@ def arrays_from_records(records, pack_can) -> RawArrays:
     ends = np.cumsum([len(c) for c in chunks], dtype=np.int64) if chunks else np.zeros(0, np.int64)
     return RawArrays(list(names), drivers, kinds, np.array(times, dtype=np.int64),
                      np.array(devs, dtype=np.int16), b"".join(chunks), ends, False)
+
+
+class _BulkDevice(NamedTuple):
+    """An IMU with a located bulk decode: its reads' bytes in one buffer."""
+
+    runner: object          # gateway.pipeline.DeviceRunner
+    recs: np.ndarray        # its records (indices into the replay's records)
+    data: bytes             # their bytes, concatenated
+    ends: np.ndarray        # where each record ends in data
+    offset: int             # the parser's stream offset where data starts
 
 
 class _Queue:
@@ -168,8 +179,8 @@ class BlockReplay:
         w = self.worker
         w._last_state, w._last_state_imu_ns = self._last_state_s, self._last_state_imu
         w._newest_imu_ns, w._restarts, w._phase = self._newest, self._restarts, self._phase
-        for runner, _i, recs, _data, _ends, _offset in self.bulk.values():
-            runner._last_arrival_ns = int(self.log_ns[recs[-1]])
+        for dev in self.bulk.values():
+            dev.runner._last_arrival_ns = int(self.log_ns[dev.recs[-1]])
 
     # ---------------------------------------------------------------- bulk devices
     def _prepare_bulk(self) -> None:
@@ -185,12 +196,13 @@ class BlockReplay:
             data = b"".join([self.data[start[r]:end[r]] for r in recs.tolist()])
             ends = np.cumsum([end[r] - start[r] for r in recs.tolist()], dtype=np.int64)
             offset = runner.parser.counters["bytes"] - runner.parser.buffered
-            self.bulk[i] = (runner, i, recs, data, ends, offset)
+            self.bulk[i] = _BulkDevice(runner, recs, data, ends, offset)
 
-    def _bulk_imu(self, runner, recs, data, ends, offset, a: int, b: int):
+    def _bulk_imu(self, dev: _BulkDevice, a: int, b: int):
         """The bulk IMU's reads among records [a, b), decoded at once, each sample stamped with
         the read that completed it: (records, t_ns, dtheta, dv) of the samples for the engine
         and [(position, record)] of the restarts before them (as DeviceRunner per read)."""
+        runner, recs, data, ends, offset = dev
         lo, hi = np.searchsorted(recs, [a, b])
         if lo == hi:
             return None
@@ -273,7 +285,7 @@ class BlockReplay:
         """Records [a, b): the devices, then the engine with the states the paced replay takes,
         then the publications in order."""
         self.pending_pub = []             # (record, sensor publication)
-        imu = [self._bulk_imu(*v[:1], *v[2:], a, b) for v in self.bulk.values()]
+        imu = [self._bulk_imu(dev, a, b) for dev in self.bulk.values()]
         imu = [x for x in imu if x is not None]
         others = self._other_devices(a, b)
         imu_rec, imu_t, imu_th, imu_dv, events = self._engine_input(imu, others)

@@ -492,25 +492,11 @@ class _SlidingHull:
     @staticmethod
     def _chain(points, serial: int) -> tuple[list, list, list, list]:
         """The monotone chain of (u, d) points, with each vertex's serial number and log."""
-        hu: list[float] = []
-        hd: list[float] = []
-        hs: list[int] = []
-        logs: list[list] = []
+        chain: tuple[list, list, list, list] = ([], [], [], [])
         for p in points:
-            x, y = p
-            while len(hu) >= 2:
-                ox, oy = hu[-2], hd[-2]
-                if (hu[-1] - ox) * (y - oy) - (hd[-1] - oy) * (x - ox) <= 0.0:   # _cross <= 0
-                    del hu[-1], hd[-1], hs[-1], logs[-1]
-                else:
-                    logs[-1].append(p)
-                    break
-            hu.append(x)
-            hd.append(y)
-            hs.append(serial)
-            logs.append([])
+            _chain_add(chain, p, serial)
             serial += 1
-        return hu, hd, hs, logs
+        return chain
 
     def _rebuild(self) -> None:
         self.hu, self.hd, self.hs, self.logs = self._chain(self.pts, self.base)
@@ -520,19 +506,7 @@ class _SlidingHull:
         self.win.append(seg)
         self.pts.append(p)
         self.win_u.append(seg.u)
-        x, y = p
-        hu, hd, hs, logs = self.hu, self.hd, self.hs, self.logs
-        while len(hu) >= 2:
-            ox, oy = hu[-2], hd[-2]
-            if (hu[-1] - ox) * (y - oy) - (hd[-1] - oy) * (x - ox) <= 0.0:       # _cross <= 0
-                del hu[-1], hd[-1], hs[-1], logs[-1]
-            else:
-                logs[-1].append(p)
-                break
-        hu.append(x)
-        hd.append(y)
-        hs.append(self.base + len(self.win) - 1)
-        logs.append([])
+        _chain_add((self.hu, self.hd, self.hs, self.logs), p, self.base + len(self.win) - 1)
 
     def drop_first(self, seg: _Segment) -> None:
         if self.win[0] is not seg:
@@ -568,6 +542,24 @@ class _SlidingHull:
         mean_u = sum(self.win_u) / len(self.win_u)
         j = min(bisect_left(hu, mean_u, 1), len(hu) - 1)
         return (hd[j] - hd[j - 1]) / (hu[j] - hu[j - 1]) if hu[j] > hu[j - 1] else None
+
+
+def _chain_add(chain: tuple[list, list, list, list], p: tuple[float, float], serial: int) -> None:
+    """One step of Andrew's monotone chain: pop the vertices p makes non-convex, log p against
+    the vertex that stays, append p."""
+    hu, hd, hs, logs = chain
+    x, y = p
+    while len(hu) >= 2:
+        ox, oy = hu[-2], hd[-2]
+        if (hu[-1] - ox) * (y - oy) - (hd[-1] - oy) * (x - ox) <= 0.0:       # _cross <= 0
+            del hu[-1], hd[-1], hs[-1], logs[-1]
+        else:
+            logs[-1].append(p)
+            break
+    hu.append(x)
+    hd.append(y)
+    hs.append(serial)
+    logs.append([])
 
 
 class ImuTimeline:
