@@ -104,7 +104,7 @@ def _records(path: Path, cfg_path: str | None):
         if len(can_devs) != 1:
             raise ConfigError("--config: a CAN log replay needs exactly one CAN device")
         records = capture.read_can_log(path, can_devs[0].name, can_devs[0].driver)
-        return cfg, records, lambda: False, (arrays_from_records(records, capture.pack_can) for _ in [0])
+        return cfg, records, lambda: False, _lazy(lambda: arrays_from_records(records, capture.pack_can))
     # a rotated recording (run.mcap -> run.0000.mcap, run.0001.mcap, ...) replays as one stream
     pieces = [path] if path.exists() else capture.rotated_paths(path)
     if not pieces:
@@ -124,6 +124,12 @@ def _records(path: Path, cfg_path: str | None):
     records = (rec for cap in caps for rec in cap.records())
     # truncation is known once the records have been read (the streaming fallback finds the cut)
     return cfg, records, lambda: any(cap.truncated for cap in caps), (cap.record_arrays() for cap in caps)
+
+
+def _lazy(make):
+    """One piece, made only if the block replay asks for it (a paced replay reads the record
+    iterator itself, and both cannot consume it)."""
+    yield make()
 
 
 def replay(path: str, cfg_path: str | None = None, speed: float | None = None, out=None,
