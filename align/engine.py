@@ -177,6 +177,7 @@ class AlignmentEngine:
         self._next_boundary = self.cfg.step_s
         self._last_step_traj = None
         self._marks: list[tuple] = []            # add_block: states asked for, not yet computed
+        self.last_block_clean = False            # add_block: was the last block clean (its fast path)
 
     def restart(self):
         """Start a new alignment from the next IMU sample (operator request)."""
@@ -310,7 +311,8 @@ class AlignmentEngine:
         t_ns = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         th = np.asarray(dtheta_s, dtype=float).reshape(len(t_ns), 3)
         dv = np.asarray(dv_s, dtype=float).reshape(len(t_ns), 3)
-        if not self._clean_block(t_ns, th, dv, events):
+        self.last_block_clean = self._clean_block(t_ns, th, dv, events)
+        if not self.last_block_clean:
             self.resolve_states()        # the unresolved states stay the last ones returned
             return self._block_in_order(t_ns, th, dv, events)
         self.counters["imu_samples"] += len(t_ns)

@@ -114,6 +114,7 @@ class BlockReplay:
         self._last_dict = (None, None)          # (the last state written, its payload)
         self._last_shell = None                 # the last state taken
         self.next_health: float | None = None   # data time of the next health publication
+        self.quiet_block = 5000                # records a block holds when nothing reads health
 
     @staticmethod
     def usable(pipe) -> bool:
@@ -150,9 +151,16 @@ class BlockReplay:
         try:
             a = 0
             for b in self._health_marks():
-                self._block(a, b + 1)
-                self._health(b)
-                a = b + 1
+                if self.sink.wants_payloads:
+                    self._block(a, b + 1)
+                    self._health(b)
+                    a = b + 1
+                elif b + 1 - a >= (self.quiet_block if self.engine.last_block_clean else 1):
+                    self._block(a, b + 1)
+                    a = b + 1
+                # nothing reads health: it is counted, the blocks run long (the per-call
+                # costs of decode, timeline and engine are most of a short block)
+                self.queue.counters["health"] += not self.sink.wants_payloads
             if a < len(self.t_s):
                 self._block(a, len(self.t_s))
             self.engine.resolve_states()
