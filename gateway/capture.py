@@ -61,7 +61,6 @@ from mcap.records import (
     SummaryOffset,
 )
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk, read_magic
-from mcap.writer import CompressionType, Writer
 
 FORMAT_VERSION = "1"
 METADATA_NAME = "polar-gateway"
@@ -488,6 +487,8 @@ class CaptureWriter:
         index = len(self.paths)
         rotating = self._rotate_bytes is not None or self._rotate_s is not None
         path = rotated_path(self._path, index) if rotating else self._path
+        # here, not at the top: mcap.writer imports importlib.metadata (~10 ms of every replay)
+        from mcap.writer import CompressionType, Writer
         self._file = open(path, "wb")
         self.paths.append(path)
         self._mcap = Writer(self._file, chunk_size=self._chunk_bytes,

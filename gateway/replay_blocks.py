@@ -24,6 +24,9 @@ vectorised propagation rounds differently). Two block replays are byte-identical
 from __future__ import annotations
 
 import json
+import math
+import os
+import sys
 from collections import deque
 from typing import NamedTuple
 
@@ -106,6 +109,12 @@ class _Queue:
 class BlockReplay:
     """Runs a capture's records through a replay-mode Pipeline in blocks (module docstring)."""
 
+    # records a block holds when nothing reads health (a short block's per-call costs of
+    # decode, timeline and engine were a third of the replay), and whether the engine may then
+    # run in a process of its own (_EngineProcess); class attributes, so tests can set them
+    quiet_block = 5000
+    engine_process = True
+
     def __init__(self, pipe, sink):
         self.pipe, self.sink = pipe, sink
         self.engine, self.worker = pipe.engine, pipe.worker
@@ -114,7 +123,7 @@ class BlockReplay:
         self._last_dict = (None, None)          # (the last state written, its payload)
         self._last_shell = None                 # the last state taken
         self.next_health: float | None = None   # data time of the next health publication
-        self.quiet_block = 5000                # records a block holds when nothing reads health
+        self.remote: _EngineProcess | None = None
 
     @staticmethod
     def usable(pipe) -> bool:
@@ -138,7 +147,8 @@ class BlockReplay:
         starts = np.concatenate([[0], arr.end[:-1]])
         self.log_ns, self.dev = arr.log_time_ns[keep], remap[arr.device[keep]]
         self.t_s = self.log_ns / 1e9
-        self.start, self.end, self.data = starts[keep].tolist(), arr.end[keep].tolist(), arr.data
+        self.start_at, self.end_at, self.data = starts[keep], arr.end[keep], arr.data
+        self.start, self.end = self.start_at.tolist(), self.end_at.tolist()
         self.data_time = data_time
         self._prepare_bulk()
         if self.next_health is None:                     # the first record of the replay
@@ -148,6 +158,9 @@ class BlockReplay:
         self._last_state_s, self._last_state_imu = w._last_state, w._last_state_imu_ns
         self._newest, self._restarts, self._phase = w._newest_imu_ns, w._restarts, w._phase
         saved_zio, pipe.zio = pipe.zio, self.queue
+        # nothing reads the states until the end: the engine can run on the second core
+        self.remote = _EngineProcess.start(self.engine) if self._engine_apart() else None
+        self.deferred = []                # (events, sensor publications) of each block sent
         try:
             a = 0
             for b in self._health_marks():
@@ -155,7 +168,7 @@ class BlockReplay:
                     self._block(a, b + 1)
                     self._health(b)
                     a = b + 1
-                elif b + 1 - a >= (self.quiet_block if self.engine.last_block_clean else 1):
+                elif b + 1 - a >= (self.quiet_block if self._last_clean() else 1):
                     self._block(a, b + 1)
                     a = b + 1
                 # nothing reads health: it is counted, the blocks run long (the per-call
@@ -163,13 +176,40 @@ class BlockReplay:
                 self.queue.counters["health"] += not self.sink.wants_payloads
             if a < len(self.t_s):
                 self._block(a, len(self.t_s))
+            if self.remote is not None:
+                self._publish_deferred()
             self.engine.resolve_states()
             self._write_ready()
             data_time["s"] = float(self.t_s[-1])       # the replay ends at its last record
         finally:
             pipe.zio, pipe.collect = saved_zio, None
+            if self.remote is not None:
+                self.remote.close()
+                self.remote = None
             self._hand_back()
         return len(self.t_s)
+
+    def _engine_apart(self) -> bool:
+        """Only with a second core to run on, and fork (the child starts as a copy: no imports)."""
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        return (not self.sink.wants_payloads and self.engine_process and hasattr(os, "fork")
+                and (cores or 1) >= 2)
+
+    def _last_clean(self) -> bool:
+        """Was the engine's last block clean (its fast path)? Long blocks only then."""
+        return self.remote.clean if self.remote is not None else self.engine.last_block_clean
+
+    def _publish_deferred(self) -> None:
+        """The engine process's states, published block by block as _block would have; the
+        engine here takes over its state (the replay ends with it)."""
+        all_pairs, engine = self.remote.finish()
+        self.remote = None
+        vars(self.engine).clear()
+        vars(self.engine).update(vars(engine))
+        for (ev, pub), pairs in zip(self.deferred, all_pairs):
+            self.pending_pub = pub
+            self._publish(ev, pairs)
+        self.deferred = []
 
     def _health_marks(self):
         """The records after which the paced replay publishes health (data time >= next)."""
@@ -200,9 +240,12 @@ class BlockReplay:
             recs = np.flatnonzero(self.dev == i)
             if len(recs) == 0:
                 continue
-            start, end = self.start, self.end
-            data = b"".join([self.data[start[r]:end[r]] for r in recs.tolist()])
-            ends = np.cumsum([end[r] - start[r] for r in recs.tolist()], dtype=np.int64)
+            start, end = self.start_at[recs], self.end_at[recs]
+            # its reads lie back to back between the other devices' ones: one slice per run
+            cut = np.flatnonzero(start[1:] != end[:-1]) + 1
+            runs = zip(start[np.concatenate([[0], cut])].tolist(), end[np.append(cut - 1, -1)].tolist())
+            data = b"".join([self.data[lo:hi] for lo, hi in runs])
+            ends = np.cumsum(end - start, dtype=np.int64)
             offset = runner.parser.counters["bytes"] - runner.parser.buffered
             self.bulk[i] = _BulkDevice(runner, recs, data, ends, offset)
 
@@ -305,9 +348,12 @@ class BlockReplay:
         # nothing reads the states without --output or --zenoh: their attitude only where a
         # result may be (a phase change); the summary's last state is computed in full
         attitude = "all" if self.sink.wants_payloads else "phase changes"
-        pairs = self.engine.add_block(imu_t, imu_th, imu_dv, [(k, item) for k, _r, item in ev],
-                                      attitude)
-        self._publish(ev, pairs)
+        block = (imu_t, imu_th, imu_dv, [(k, item) for k, _r, item in ev], attitude)
+        if self.remote is not None:       # its states come back at the end (run)
+            self.remote.add_block(block)
+            self.deferred.append((ev, self.pending_pub))
+            return
+        self._publish(ev, self.engine.add_block(*block))
 
     def _other_devices(self, a: int, b: int) -> list:
         """Records of devices without a bulk decode, read by read through their runner, as
@@ -362,24 +408,14 @@ class BlockReplay:
         after each record, on data time), in its order: a record's items, then its state.
         A restart is always followed by the IMU sample that caused it, so after a record the
         newest IMU time is that of its last sample."""
-        period = self.worker.period
-        newest, last_imu, last_s = self._newest, self._last_state_imu, self._last_state_s
-        last_of = (np.searchsorted(imu_rec, np.arange(a, b), side="right")).tolist()
-        imu_t = imu_t.tolist()
-        t_s = self.t_s[a:b].tolist()
-        marks = []
-        for i, clock in enumerate(t_s):
-            k = last_of[i]
-            if k:
-                newest = imu_t[k - 1]
-            if newest is not None and newest != last_imu and (
-                    last_imu is None or newest - last_imu >= period * 0.999e9 or newest < last_imu):
-                marks.append((k, a + i, ("state",)))
-                last_s, last_imu = clock, newest
-            elif clock - last_s >= 2.0 * period:
-                marks.append((k, a + i, ("state",)))
-                last_s, last_imu = clock, newest
-        self._newest, self._last_state_imu, self._last_state_s = newest, last_imu, last_s
+        last_of = np.searchsorted(imu_rec, np.arange(a, b), side="right")
+        state = (self._newest, self._last_state_imu, self._last_state_s)
+        t_s = self.t_s[a:b]
+        fast = _state_marks_sorted(self.worker.period, t_s, imu_t, last_of, state)
+        found, state = fast or _state_marks(self.worker.period, t_s.tolist(), imu_t.tolist(),
+                                            last_of.tolist(), state)
+        self._newest, self._last_state_imu, self._last_state_s = state
+        marks = [(k, a + i, ("state",)) for k, i in found]
         # stable: events of one record keep their order; a state comes after its record's items
         return sorted(events + marks, key=lambda e: (e[1], e[2][0] == "state"))
 
@@ -452,6 +488,139 @@ class BlockReplay:
         pipe.last_health = pipe.health()
         pipe.last_state = shown
         self.queue.publish_health(pipe.last_health)
+
+
+def _state_marks(period: float, t_s: list, imu_t: list, last_of: list, state: tuple):
+    """EngineWorker.maybe_emit_state after each record: [(IMU samples before, record)] of the
+    states taken, and the rule's state after them (newest IMU time, that of the last state,
+    the last state's clock). Record i has clock t_s[i] and the first last_of[i] IMU samples."""
+    newest, last_imu, last_s = state
+    marks = []
+    for i, clock in enumerate(t_s):
+        k = last_of[i]
+        if k:
+            newest = imu_t[k - 1]
+        if newest is not None and newest != last_imu and (
+                last_imu is None or newest - last_imu >= period * 0.999e9 or newest < last_imu):
+            marks.append((k, i))
+            last_s, last_imu = clock, newest
+        elif clock - last_s >= 2.0 * period:
+            marks.append((k, i))
+            last_s, last_imu = clock, newest
+    return marks, (newest, last_imu, last_s)
+
+
+def _state_marks_sorted(period: float, t_s: np.ndarray, imu_t: np.ndarray, last_of: np.ndarray,
+                        state: tuple):
+    """_state_marks when the newest IMU time never goes back (None otherwise): from one state,
+    the next is the first record whose newest IMU time is a period on (an exact integer
+    threshold) or whose clock is two periods on (clock - last_s grows with the clock), both
+    found by binary search: one step per state instead of one per record."""
+    newest0, last_imu, last_s = state
+    n = len(t_s)
+    have = last_of > 0
+    known = 0 if newest0 is not None else (int(np.argmax(have)) if have.any() else n)
+    newest = np.full(n, np.iinfo(np.int64).min if newest0 is None else newest0, np.int64)
+    newest[have] = imu_t[last_of[have] - 1]
+    seen = newest[known:]
+    if len(seen) and ((np.diff(seen) < 0).any() or (last_imu is not None and seen[0] < last_imu)):
+        return None
+    step_ns = math.ceil(period * 0.999e9)  # d >= period * 0.999e9 <=> d >= this, d an integer
+    marks, i = [], 0
+    while i < n:
+        j = max(i, known)
+        if j < n and last_imu is not None:
+            j = max(j, int(np.searchsorted(newest, last_imu + step_ns, side="left")))
+        j = min(j, _first_clock_after(t_s, i, last_s, 2.0 * period))
+        if j >= n:
+            break
+        marks.append((int(last_of[j]), j))
+        last_s, last_imu = float(t_s[j]), (int(newest[j]) if j >= known else None)
+        i = j + 1
+    return marks, (int(newest[-1]) if known < n else newest0, last_imu, last_s)
+
+
+def _first_clock_after(t_s: np.ndarray, i: int, last_s: float, gap: float) -> int:
+    """The first record from i whose clock - last_s >= gap (len(t_s) if none)."""
+    n = len(t_s)
+    j = max(i, int(np.searchsorted(t_s, last_s + gap, side="left")))
+    while j > i and t_s[j - 1] - last_s >= gap:
+        j -= 1
+    while j < n and not t_s[j] - last_s >= gap:
+        j += 1
+    return j
+
+
+class _EngineProcess:
+    """The engine in a forked process (--speed max, nothing reads the states before the end):
+    the blocks go to it as they are made, so decoding and the filter run on two cores. It
+    answers each block with whether it was clean (the block length depends on it) and at the
+    end returns every block's (state, restarts) with the engine itself, in one pickle, so that
+    the states the engine still refers to are the ones returned."""
+
+    def __init__(self, conn, proc):
+        self.conn, self.proc = conn, proc
+        self.clean = False
+
+    @classmethod
+    def start(cls, engine) -> "_EngineProcess":
+        import multiprocessing            # only for this (7 ms of start-up otherwise)
+        ctx = multiprocessing.get_context("fork")
+        ours, theirs = ctx.Pipe()
+        sys.stdout.flush()                # the child must not write the parent's buffers again
+        sys.stderr.flush()
+        proc = ctx.Process(target=_engine_main, args=(engine, theirs), daemon=True,
+                           name="polar-gateway-replay-engine")
+        proc.start()
+        theirs.close()
+        return cls(ours, proc)
+
+    def add_block(self, block: tuple) -> None:
+        try:
+            self.conn.send(block)
+        except BrokenPipeError:           # it ended: its last word says why
+            while True:
+                self._recv()
+        while self.conn.poll():
+            self.clean = self._recv()
+
+    def finish(self) -> tuple[list, object]:
+        self.conn.send(None)
+        while isinstance(reply := self._recv(), bool):
+            pass
+        return reply
+
+    def _recv(self):
+        try:
+            reply = self.conn.recv()
+        except EOFError:
+            raise RuntimeError(f"replay engine process ended (exit code {self.proc.exitcode})") from None
+        if isinstance(reply, str):
+            raise RuntimeError(f"replay engine process failed:\n{reply}")
+        return reply
+
+    def close(self) -> None:
+        self.conn.close()
+        self.proc.join(timeout=5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+
+
+def _engine_main(engine, conn) -> None:
+    """The engine process: add_block for each block until None, then everything back."""
+    try:
+        pairs = []
+        while (block := conn.recv()) is not None:
+            pairs.append(engine.add_block(*block))
+            conn.send(engine.last_block_clean)
+        engine.resolve_states()
+        conn.send((pairs, engine))
+    except BaseException:             # the parent raises it, with this text
+        import traceback
+        conn.send(traceback.format_exc())
+    finally:
+        conn.close()
 
 
 class _RecordingProxy:

@@ -207,3 +207,106 @@ def test_rotated_pieces_replay_as_one_stream_in_blocks(tmp_path):
     ref, ours = _both(base)
     _assert_equivalent(ref, ours)
     assert ours[0]["records"] == sum(1 for _ in cap.records())
+
+
+# ---------------------------------------------------------------- without a consumer
+# No --output, no --zenoh: health is only counted, blocks run 5000 records, the engine runs in
+# a forked process (BlockReplay.engine_process) and its states come back at the end.
+
+def _quiet_both(path, cfg=None):
+    return replay(str(path), cfg, paced_only=True), replay(str(path), cfg)
+
+
+def _assert_same_summary(ref, ours):
+    for key in ("records", "publications", "engine", "truncated"):
+        assert ours[key] == ref[key], key
+    assert _close(ours["state"], ref["state"]) and _close(ours["result"], ref["result"])
+
+
+@pytest.mark.parametrize("engine_process", [True, False])
+def test_without_a_consumer_faults_and_a_clock_jump_give_the_same_summary(tmp_path, monkeypatch,
+                                                                         engine_process):
+    from gateway.replay_blocks import BlockReplay
+    monkeypatch.setattr(BlockReplay, "engine_process", engine_process)
+    monkeypatch.setattr(BlockReplay, "quiet_block", 700)      # several long blocks in 40 s
+    src = tmp_path / "src.mcap"
+    simulate(str(src), duration_s=40.0, seed=8, coarse_s=15.0, fine_s=60.0, sea_state=1.7,
+             drop_prob=0.02, garbage_prob=0.02)
+    cap = capture.read_capture(src)
+    records = list(cap.records())
+    t_mid = records[len(records) // 2].log_time_ns
+    path = tmp_path / "jump.mcap"
+    with capture.CaptureWriter(path, config_toml=cap.config_toml) as w:
+        for rec in records:
+            t = rec.log_time_ns + (300_000_000 if rec.log_time_ns >= t_mid and rec.device == "imu" else 0)
+            w.add_serial(rec.device, rec.driver, rec.payload, t)
+    ref, ours = _quiet_both(path)
+    _assert_same_summary(ref, ours)
+    assert ours["engine"]["restarts"] >= 1 and ours["engine"]["imu_gaps_bridged"] > 0
+
+
+def test_without_a_consumer_a_failing_engine_process_is_an_error_with_its_traceback(
+        through_fine, monkeypatch):
+    from align.engine import AlignmentEngine
+    calls = []
+
+    def broken(self, *args, **kw):
+        calls.append(1)
+        if len(calls) > 3:
+            raise ValueError("engine broke on purpose")
+        return original(self, *args, **kw)
+
+    original = AlignmentEngine.add_block
+    monkeypatch.setattr(AlignmentEngine, "add_block", broken)    # the fork inherits it
+    with pytest.raises(RuntimeError, match="(?s)replay engine process failed.*engine broke on purpose"):
+        replay(str(through_fine))
+    assert calls == []          # it ran in the child, not here
+
+
+def _marks_cases():
+    """(period, clock, IMU times, last_of, state) of blocks as the replay builds them."""
+    from hypothesis import strategies as st
+
+    @st.composite
+    def case(draw):
+        n = draw(st.integers(0, 60))
+        period = draw(st.sampled_from([0.1, 1 / 7, 0.05, 0.3]))
+        t0 = draw(st.floats(0.0, 2e9, allow_nan=False))
+        clock = sorted(t0 + draw(st.floats(0.0, 0.2)) * i for i in range(n))
+        per = draw(st.lists(st.integers(0, 3), min_size=n, max_size=n))   # IMU samples a record
+        m = sum(per)
+        base = draw(st.integers(0, 2 ** 62))
+        steps = draw(st.lists(st.integers(-3_000_000, 60_000_000), min_size=m, max_size=m))
+        imu = [base]
+        for d in steps:
+            imu.append(imu[-1] + d)
+        imu = imu[1:]
+        last_of = list(itertools.accumulate(per))
+        newest0 = draw(st.one_of(st.none(), st.integers(base - 10 ** 9, base + 10 ** 9)))
+        last_imu = None if newest0 is None else draw(st.one_of(st.none(), st.just(newest0),
+                                                               st.integers(newest0 - 10 ** 9, newest0)))
+        last_s = draw(st.floats(t0 - 2.0, t0 + 0.5))
+        return period, clock, imu, last_of, (newest0, last_imu, last_s)
+    return case()
+
+
+import itertools  # noqa: E402
+
+from hypothesis import given, settings  # noqa: E402
+
+
+@settings(max_examples=400, deadline=None)
+@given(_marks_cases())
+def test_state_marks_by_binary_search_equal_the_record_by_record_rule(case):
+    import numpy as np
+
+    from gateway.replay_blocks import _state_marks, _state_marks_sorted
+    period, clock, imu, last_of, state = case
+    ref = _state_marks(period, clock, imu, last_of, state)
+    fast = _state_marks_sorted(period, np.array(clock, float), np.array(imu, np.int64),
+                               np.array(last_of, np.int64), state)
+    if fast is not None:
+        assert fast == ref
+    else:    # only when the newest IMU time goes back
+        seen = [x for x in (imu[k - 1] if k else state[0] for k in last_of) if x is not None]
+        assert any(b < a for a, b in zip(seen, seen[1:])) or (state[1] is not None and seen[0] < state[1])
