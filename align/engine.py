@@ -31,6 +31,10 @@ from .rotations import (cross, euler_from_mat, mat_from_euler_deg, mat_from_quat
 from .strapdown import Strapdown, propagate_attitude
 
 PHASES = ("waiting", "coarse", "fine", "aligned", "failed")
+# _sigma_deg's finite-difference step (rad) and the perturbed identities I + [eps e_i x], i = 0..2
+_SIGMA_EPS = 1e-7
+_SIGMA_PERTURBATIONS = np.eye(3) + skew(_SIGMA_EPS * np.eye(3))
+_NORM_MARGIN = 1.0 - 1e-9                   # _clean_block: squared limits, shrunk by this
 HEADING_POLICIES = ("auto", "always", "never")
 
 
@@ -121,7 +125,12 @@ def _good_reference(roll_deg, pitch_deg, heading_true_deg, speed) -> bool:
             return False
     except TypeError:                                              # None or not a number
         return False
-    return speed is None or (len(speed) == 3 and _finite(speed))
+    if speed is None:
+        return True
+    if len(speed) != 3:
+        return False
+    surge, sway, heave = speed                     # (unrolled: this runs at the reference rate)
+    return math.isfinite(surge) and math.isfinite(sway) and math.isfinite(heave)
 
 
 class AlignmentEngine:
@@ -135,7 +144,10 @@ class AlignmentEngine:
         self.mat_Ge_site = earth.mat_Ge(self.lat, self.lon)
         self.mat_ge_site = earth.mat_ge(self.lat, self.lon)
         self.sigma = float(earth.grid_angle(self.lat, self.lon))
+        self._grid_angle_deg = math.degrees(self.sigma)
+        self._bias_lists = (None, None, None, None)  # fine biases (arrays) and their payload lists
         self.mat_bs = mat_from_euler_deg(cfg.imu_mounting_deg)          # C_s^b
+        self._imu_mounted = not np.array_equal(self.mat_bs, np.eye(3))
         self.mat_b_ref = mat_from_euler_deg(cfg.ref_mounting_deg)       # C_dev^b
         self._ref_mounted = not np.array_equal(self.mat_b_ref, np.eye(3))
         self.dt_nominal = 1.0 / cfg.imu_rate_hz
@@ -318,24 +330,38 @@ class AlignmentEngine:
         self.counters["imu_samples"] += len(t_ns)
         t = (t_ns - self.t0_ns) * 1e-9
         dt = np.diff(t_ns, prepend=self._last_imu_ns) * 1e-9
+        # The samples are queued lazily: only when a filter step must run before the next item
+        # (its sample has come), not at every item; an item between two steps only needs the
+        # sample count and time it stands after (one queued piece a step, not one an item).
+        last_ns0 = self._last_imu_ns
         states: list = []
-        done = 0
+        fed = queued = 0                 # samples before the current item / already queued
+        step_at = self._step_sample(t)   # the sample whose arrival runs the next filter step
         for k, item in events:
-            if k > done:
-                self._append_clean(t[done:k], dt[done:k], th[done:k], dv[done:k], t_ns[k - 1])
-                done = k
+            if k > fed:
+                fed = k
+            while fed > step_at:         # that step comes before this item
+                self._append_clean(t[queued:step_at + 1], dt[queued:step_at + 1], th[queued:step_at + 1],
+                                   dv[queued:step_at + 1], t_ns[step_at])
+                queued = step_at + 1
+                step_at = self._step_sample(t)
             if item[0] == "ref":
                 self.add_reference(*item[1:])
-            else:
-                st = self._state_shell(self._last_imu_ns)
-                self._fill_step_fields(st)
-                if attitude == "all" or st.phase != self._last_state_phase:
-                    self._marks.append((self._pending_count, st))
-                self._last_state_phase = st.phase
-                states.append((st, self.counters["restarts"]))
-        if done < len(t_ns):
-            self._append_clean(t[done:], dt[done:], th[done:], dv[done:], t_ns[-1])
+                continue
+            st = self._state_shell(int(t_ns[fed - 1]) if fed else last_ns0)
+            self._fill_step_fields(st)
+            if attitude == "all" or st.phase != self._last_state_phase:
+                self._marks.append((self._pending_count + fed - queued, st))
+            self._last_state_phase = st.phase
+            states.append((st, self.counters["restarts"]))
+        if queued < len(t_ns):
+            self._append_clean(t[queued:], dt[queued:], th[queued:], dv[queued:], t_ns[-1])
         return states
+
+    def _step_sample(self, t) -> int:
+        """Index of the first sample of t (engine time, increasing) past the wait of the next
+        filter step, i.e. whose arrival makes _append run it; len(t) if none is."""
+        return int(np.searchsorted(t, self._next_boundary + self.cfg.ref_wait_s + 1e-9, side="right"))
 
     @property
     def unresolved_states(self) -> int:
@@ -362,11 +388,13 @@ class AlignmentEngine:
             return False
         if len(t_ns) == 0:
             return True
+        # The largest squared norm within the limit (a NaN or inf fails it too), with a margin
+        # for the rounding of the squares: a sample that close to a limit takes the general
+        # path, whose add_imu_batch decides on it exactly.
+        with np.errstate(invalid="ignore", over="ignore"):
+            ok = (np.einsum("ij,ij->i", th, th).max() <= self._max_dtheta ** 2 * _NORM_MARGIN
+                  and np.einsum("ij,ij->i", dv, dv).max() <= self._max_dv ** 2 * _NORM_MARGIN)
         nominal = self.dt_nominal
-        with np.errstate(invalid="ignore"):
-            ok = (np.isfinite(th).all() and np.isfinite(dv).all()
-                  and (np.linalg.norm(th, axis=1) <= self.cfg.max_rate_dps * DEG * nominal).all()
-                  and (np.linalg.norm(dv, axis=1) <= self.cfg.max_accel_g * earth.G0 * nominal).all())
         steps = np.diff(t_ns, prepend=self._last_imu_ns)
         return bool(ok and steps.min() > 0 and (steps * 1e-9).max() <= 1.5 * nominal)
 
@@ -411,9 +439,10 @@ class AlignmentEngine:
             return
         mat_gb = _mat_from_euler_scalar(roll_deg * DEG, pitch_deg * DEG, (heading_true_deg or 0.0) * DEG)
         if self._ref_mounted:                   # C_dev^g C_b^dev; an ideal mounting needs no product
-            mat_gb = mat_gb @ self.mat_b_ref.T
+            mat_gb = np.array(mat_gb).reshape(3, 3) @ self.mat_b_ref.T
+        # the speeds as sent (three numbers): the filter stacks a step's samples with np.array
         self._refs.append(RefSample(t=t, mat_gb=mat_gb, has_heading=heading_true_deg is not None,
-                                    speed_vessel=None if speed_vessel_mps is None else np.asarray(speed_vessel_mps, float)))
+                                    speed_vessel=None if speed_vessel_mps is None else tuple(speed_vessel_mps)))
 
     # ----- processing ------------------------------------------------------------------------
     def _pending_after(self, skip):
@@ -431,7 +460,11 @@ class AlignmentEngine:
                 break
         tail.reverse()
         t, dt, th, dv = (np.concatenate(x) for x in zip(*tail))
-        return t, dt, th @ self.mat_bs.T, dv @ self.mat_bs.T
+        return t, dt, self._to_body(th), self._to_body(dv)
+
+    def _to_body(self, x_s):
+        """Sensor-frame increments (n, 3) in the body frame; an ideal mounting needs no product."""
+        return x_s @ self.mat_bs.T if self._imu_mounted else x_s
 
     def _merge_pending(self):
         """The queued samples as one block (they arrive in many small ones)."""
@@ -446,7 +479,7 @@ class AlignmentEngine:
         k = int(np.searchsorted(t, t_end + 1e-9, side="right"))
         self._pending = [(t[k:], dt[k:], th[k:], dv[k:])] if k < len(t) else []
         self._pending_count = len(t) - k
-        return t[:k], dt[:k], th[:k] @ self.mat_bs.T, dv[:k] @ self.mat_bs.T
+        return t[:k], dt[:k], self._to_body(th[:k]), self._to_body(dv[:k])
 
     def _refs_until(self, t_end):
         out = []
@@ -467,13 +500,18 @@ class AlignmentEngine:
             return                              # a bridged gap spans this step
         refs = self._refs_until(boundary)
         self._recent_refs.extend(refs)
+        fine_step = self.phase in ("fine", "aligned")
         if self.phase == "coarse":
             self._coarse_step(t, dt, th, dv, refs)
-        elif self.phase in ("fine", "aligned"):
+        elif fine_step:
             self._fine_step(t, dt, th, dv, refs)
         self._processed_s = float(t[-1])
         self._probe = None
         self._step_sigma = self._step_end_sigma()
+        if fine_step and self.phase == "fine":          # (not at the hand-over from coarse)
+            self._check_convergence(self._processed_s, self._step_sigma)
+            if self.phase == "failed":
+                self._step_sigma = None
         if self.phase == "aligned" and self.result_state is None:
             self.result_state = self.state()
 
@@ -572,13 +610,10 @@ class AlignmentEngine:
         self.counters["ref_used"] = fine.counters["ref_used"]
         if fine.failed_reason:
             self.phase, self.reason = "failed", fine.failed_reason
-            return
-        if self.phase == "fine":
-            self._check_convergence(float(t[-1]))
 
-    def _check_convergence(self, t_s):
+    def _check_convergence(self, t_s, sig):
+        """After a fine step (t_s its end, sig its 1-sigma angles): aligned, failed or on."""
         fine_elapsed = t_s - self.fine_start_s
-        sig = self._step_end_sigma()
         ok = (sig["roll"] <= self.cfg.converge_level_deg and sig["pitch"] <= self.cfg.converge_level_deg
               and sig["heading"] <= self.cfg.converge_heading_deg)
         if ok and fine_elapsed >= self.cfg.fine_min_s:
@@ -594,16 +629,12 @@ class AlignmentEngine:
         mat_Gn = self.mat_Ge_site @ mat_ne.T
         mat_Gb = mat_Gn @ mat_nb
         cov_G = mat_Gn @ cov_n @ mat_Gn.T
+        # Jacobian by forward differences: column i from the small rotation eps about G axis i,
+        # the three perturbed matrices in one stacked product (the same bits as one at a time)
         base = np.array(euler_from_mat(mat_Gb))
-        jac = np.zeros((3, 3))
-        eps = 1e-7
-        for i in range(3):
-            d = np.zeros(3)
-            d[i] = eps
-            pert = np.array(euler_from_mat((np.eye(3) + skew(d)) @ mat_Gb))
-            diff = pert - base
-            diff[2] = math.remainder(diff[2], 2 * math.pi)
-            jac[:, i] = diff / eps
+        diff = np.array(euler_from_mat(_SIGMA_PERTURBATIONS @ mat_Gb)) - base[:, None]
+        diff[2] = [math.remainder(d, 2 * math.pi) for d in diff[2].tolist()]
+        jac = diff / _SIGMA_EPS
         var = np.diag(jac @ cov_G @ jac.T)
         sig = np.degrees(np.sqrt(np.maximum(var, 0.0)))
         return {"roll": float(sig[0]), "pitch": float(sig[1]), "heading": float(min(sig[2], 180.0))}
@@ -672,7 +703,7 @@ class AlignmentEngine:
         return AlignState(phase=self.phase, method=cfg.method, imu_time_ns=last_imu_ns,
                           elapsed_s=0.0 if self.t0_ns is None or last_imu_ns is None
                           else (last_imu_ns - self.t0_ns) * 1e-9,
-                          lat_deg=cfg.lat_deg, lon_deg=cfg.lon_deg, grid_angle_deg=math.degrees(self.sigma),
+                          lat_deg=cfg.lat_deg, lon_deg=cfg.lon_deg, grid_angle_deg=self._grid_angle_deg,
                           converged=self.phase == "aligned", heading_source=self.heading_source,
                           coarse_form=cfg.coarse_form, reason=self.reason)
 
@@ -681,8 +712,18 @@ class AlignmentEngine:
         if self._step_sigma is not None:
             st.sigma_deg = dict(self._step_sigma)
         if self.fine is not None and self.phase in ("fine", "aligned"):
-            st.gyro_bias_dph = (self.fine.bias_gyro / DPH).tolist()
-            st.accel_bias_ug = (self.fine.bias_accel / UG).tolist()
+            gyro_dph, accel_ug = self._bias_payload(self.fine)
+            st.gyro_bias_dph, st.accel_bias_ug = list(gyro_dph), list(accel_ug)
+
+    def _bias_payload(self, fine):
+        """The fine filter's biases in deg/h and ug as lists, converted once per new estimate
+        (the filter replaces its bias arrays at each feedback; a state a tenth of a second)."""
+        gyro, accel, gyro_dph, accel_ug = self._bias_lists
+        if gyro is not fine.bias_gyro or accel is not fine.bias_accel:
+            gyro, accel = fine.bias_gyro, fine.bias_accel
+            gyro_dph, accel_ug = (gyro / DPH).tolist(), (accel / UG).tolist()
+            self._bias_lists = (gyro, accel, gyro_dph, accel_ug)
+        return gyro_dph, accel_ug
 
     def state(self) -> AlignState:
         st = self._state_shell(self._last_imu_ns)
@@ -713,11 +754,12 @@ class AlignmentEngine:
 
 
 def _mat_from_euler_scalar(r, p, h):
-    """rotations.mat_from_euler for one angle triple, in plain floats (it runs per sample)."""
+    """rotations.mat_from_euler for one angle triple, in plain floats (it runs per sample), as
+    a row-major 9-tuple: the filter step stacks a step's references into one array anyway."""
     cr, sr, cp, sp, ch, sh = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(h), math.sin(h)
-    return np.array([[ch * cr + sh * sp * sr, sh * cp, ch * sr - sh * sp * cr],
-                     [-sh * cr + ch * sp * sr, ch * cp, -sh * sr - ch * sp * cr],
-                     [-cp * sr, sp, cp * cr]])
+    return (ch * cr + sh * sp * sr, sh * cp, ch * sr - sh * sp * cr,
+            -sh * cr + ch * sp * sr, ch * cp, -sh * sr - ch * sp * cr,
+            -cp * sr, sp, cp * cr)
 
 
 def _propagate_all(q, prev_dtheta, dthetas):

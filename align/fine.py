@@ -87,12 +87,13 @@ class FineConfig:
 
 @dataclass
 class RefSample:
-    """An attitude-reference sample on the engine timeline (s), our signs, C_b^g at the site."""
+    """An attitude-reference sample on the engine timeline (s), our signs, C_b^g at the site
+    ((3, 3), or its 9 entries row-major: the filter stacks a step's samples with np.array)."""
 
     t: float
-    mat_gb: np.ndarray
+    mat_gb: np.ndarray | tuple
     has_heading: bool
-    speed_vessel: np.ndarray | None     # surge, sway (+port), heave speeds, m/s
+    speed_vessel: np.ndarray | tuple | None     # surge, sway (+port), heave speeds, m/s
 
 
 class FineAligner:
@@ -328,7 +329,7 @@ class FineAligner:
 
     def _ref_mats_nb(self, refs, mats_nb_sins):
         """The references' attitudes in n; where heading is missing, the SINS heading fills in."""
-        mat_gb = np.array([r.mat_gb for r in refs])
+        mat_gb = _stack_mat_gb(refs)
         has_heading = np.array([r.has_heading for r in refs])
         mat_s = np.asarray(mats_nb_sins, dtype=float).transpose(1, 2, 0)
         return self._ref_mats_cols(mat_gb, has_heading, mat_s).transpose(2, 0, 1)
@@ -350,7 +351,7 @@ class FineAligner:
         has_heading = [r.has_heading for r in refs]
         at = traj["at_query"]
         mat_s = at[:9].reshape(3, 3, -1)
-        mat_r = self._ref_mats_cols(np.array([r.mat_gb for r in refs]), has_heading, mat_s)
+        mat_r = self._ref_mats_cols(_stack_mat_gb(refs), has_heading, mat_s)
         # unskew of -C(SINS) C(ref)^T: the cross products of matching columns, summed
         prod = np.einsum("ikm,jkm->ijm", mat_s, mat_r).reshape(9, -1)
         w_all = at[9:12]
@@ -452,6 +453,11 @@ class FineAligner:
     def mat_eb(self, mat_nb=None):
         """C_b^e of the current (or a given) C_b^n."""
         return self.mat_ne.T @ (self.mat_nb if mat_nb is None else mat_nb)
+
+
+def _stack_mat_gb(refs):
+    """The references' C_b^g as one stack (m, 3, 3)."""
+    return np.array([r.mat_gb for r in refs]).reshape(-1, 3, 3)
 
 
 def _mat_from_quat_scalar(q):
