@@ -31,9 +31,9 @@ from .rotations import (cross, euler_from_mat, mat_from_euler_deg, mat_from_quat
 from .strapdown import Strapdown, propagate_attitude
 
 PHASES = ("waiting", "coarse", "fine", "aligned", "failed")
-# _sigma_deg's finite-difference step (rad) and the perturbed identities I + [eps e_i x], i = 0..2
+# _sigma_deg's finite-difference step (rad); I, then the perturbed identities I + [eps e_i x]
 _SIGMA_EPS = 1e-7
-_SIGMA_PERTURBATIONS = np.eye(3) + skew(_SIGMA_EPS * np.eye(3))
+_SIGMA_PERTURBATIONS = np.concatenate([np.eye(3)[None], np.eye(3) + skew(_SIGMA_EPS * np.eye(3))])
 _NORM_MARGIN = 1.0 - 1e-9                   # _clean_block: squared limits, shrunk by this
 HEADING_POLICIES = ("auto", "always", "never")
 
@@ -300,7 +300,11 @@ class AlignmentEngine:
         self._flush_scalar()
         self._pending.append((t, dt, th, dv))
         self._pending_count += len(t)
-        while t[-1] > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
+        self._run_due_steps(t[-1])
+
+    def _run_due_steps(self, t_last):
+        """The filter steps whose wait the newest queued sample (at t_last) has passed."""
+        while t_last > self._next_boundary + self.cfg.ref_wait_s + 1e-9:
             self._process_step()
 
     def add_block(self, t_ns, dtheta_s, dv_s, events=(), attitude: str = "all") -> list[tuple[AlignState, int]]:
@@ -341,8 +345,7 @@ class AlignmentEngine:
             if k > fed:
                 fed = k
             while fed > step_at:         # that step comes before this item
-                self._append_clean(t[queued:step_at + 1], dt[queued:step_at + 1], th[queued:step_at + 1],
-                                   dv[queued:step_at + 1], t_ns[step_at])
+                self._append_clean((t, dt, th, dv), queued, step_at + 1, t_ns[step_at])
                 queued = step_at + 1
                 step_at = self._step_sample(t)
             if item[0] == "ref":
@@ -355,7 +358,7 @@ class AlignmentEngine:
             self._last_state_phase = st.phase
             states.append((st, self.counters["restarts"]))
         if queued < len(t_ns):
-            self._append_clean(t[queued:], dt[queued:], th[queued:], dv[queued:], t_ns[-1])
+            self._append_clean((t, dt, th, dv), queued, len(t_ns), t_ns[-1])
         return states
 
     def _step_sample(self, t) -> int:
@@ -416,9 +419,18 @@ class AlignmentEngine:
             self.add_imu_batch(t_ns[done:], th[done:], dv[done:])
         return states
 
-    def _append_clean(self, t, dt, th, dv, last_ns):
+    def _append_clean(self, block, lo, hi, last_ns):
+        """_append of samples lo..hi-1 of a clean block (t, dt, th, dv). Every sample of a clean
+        block is queued, so the queued ones are the last ones fed: when they are all from this
+        block, the queue becomes one slice of it (the filter step then joins no pieces)."""
         self._last_imu_ns = int(last_ns)
-        self._append(t, dt, th, dv)
+        back = self._pending_count
+        if 0 < back <= lo:
+            self._pending = [tuple(x[lo - back:hi] for x in block)]
+            self._pending_count = back + hi - lo
+            self._run_due_steps(block[0][hi - 1])
+        else:
+            self._append(*(x[lo:hi] for x in block))
 
     def add_reference(self, t_ns: int, roll_deg, pitch_deg, heading_true_deg=None, speed_vessel_mps=None) -> None:
         """An attitude-reference sample valid at t_ns (latency removed), our signs."""
@@ -629,10 +641,11 @@ class AlignmentEngine:
         mat_Gn = self.mat_Ge_site @ mat_ne.T
         mat_Gb = mat_Gn @ mat_nb
         cov_G = mat_Gn @ cov_n @ mat_Gn.T
-        # Jacobian by forward differences: column i from the small rotation eps about G axis i,
-        # the three perturbed matrices in one stacked product (the same bits as one at a time)
-        base = np.array(euler_from_mat(mat_Gb))
-        diff = np.array(euler_from_mat(_SIGMA_PERTURBATIONS @ mat_Gb)) - base[:, None]
+        # Jacobian by forward differences: column i from the small rotation eps about G axis i;
+        # the angles of C_b^G and of the three perturbed matrices from one stacked product (the
+        # same bits as one at a time: the identity's product is exact)
+        angles = np.array(euler_from_mat(_SIGMA_PERTURBATIONS @ mat_Gb))       # (angle, 1 + i)
+        diff = angles[:, 1:] - angles[:, :1]
         diff[2] = [math.remainder(d, 2 * math.pi) for d in diff[2].tolist()]
         jac = diff / _SIGMA_EPS
         var = np.diag(jac @ cov_G @ jac.T)

@@ -139,6 +139,7 @@ class FineAligner:
         self._phi_template = np.eye(N_STATES)
         self._transport_key = None
         self._transport_value = None
+        self._transport_ok = False
         self._r_motion = {"sway": np.diag([cfg.sway_amplitude_m, cfg.sway_amplitude_m, cfg.heave_amplitude_m]) ** 2,
                           "zero": np.eye(3) * cfg.zero_velocity_sigma_mps**2}
         self.counters = {"ref_used": 0, "ref_gated": 0, "motion_gated": 0, "updates": 0}
@@ -188,7 +189,9 @@ class FineAligner:
         key = self.mat_ne.tobytes()
         if self._transport_key != key:
             self._transport_key = key
-            self._transport_value = self.frame.transport_matrix(self.mat_ne, self.alt)
+            self._transport_value = value = self.frame.transport_matrix(self.mat_ne, self.alt)
+            # finite and at most 1 rad/s per m/s (what step checks; kept with the value)
+            self._transport_ok = bool(np.isfinite(value).all() and abs(value).max() <= 1.0)
         return self._transport_value
 
     def _mat_in_split(self):
@@ -203,7 +206,7 @@ class FineAligner:
         if self.failed_reason:
             return
         transport = self._transport()
-        if not np.isfinite(transport).all() or abs(transport).max() > 1.0:
+        if not self._transport_ok:
             # 1 rad/s of frame rate per m/s of velocity: only a tan L at the pole gets here.
             self.failed_reason = f"{self.frame.name} transport rate overflowed (tan L at latitude)"
             return
@@ -275,21 +278,23 @@ class FineAligner:
         np.add(wq[0] * y[0] + wq[1] * y[1], y[2], out=mat_q)
         # The navigation frame turns with the transport rate (tan L lives here for 'conventional').
         self.mat_ne = _mat_from_quat_scalar(_quat_from_rotvec_scalar(*(-w_en * span).tolist())) @ self.mat_ne
-        finite = bool(np.isfinite(mats).all() and np.isfinite(v).all() and np.isfinite(self.mat_ne).all())
+        # one sum per stack: a NaN or inf anywhere makes it non-finite (the entries are bounded)
+        finite = math.isfinite(mats.sum() + v.sum() + self.mat_ne.sum())
+        w_ie = self.omega_ie_n()                          # at the new C_e^n (_predict's too)
         w_ib_n = (mat_q.reshape(3, 3, m2) * (th[:, idx] / dt[idx])[None, :, :]).sum(axis=1)
-        np.subtract(w_ib_n, (self.omega_ie_n() + w_en)[:, None], out=at[9:12])
+        np.subtract(w_ib_n, (w_ie + w_en)[:, None], out=at[9:12])
         at[12:15] = v[:, idx]
         m = len(t_query)
         at_query = (1 - a) * at[:, :m] + a * at[:, m:]
         return {"finite": finite, "at_query": at_query, "f_n": dv_n.sum(axis=1) / span,
-                "mat_nb_mean": mat_nb_mean, "w_en": w_en, "span": span}
+                "mat_nb_mean": mat_nb_mean, "w_en": w_en, "w_ie": w_ie, "span": span}
 
     def _predict(self, traj):
         """Covariance over the step. Only the first 15 states (phi, dv, dp, eps, nabla) carry
         dynamics with noise; psi, eps_r, tau propagate exactly (psi' = eps_r, no noise), so the van
         Loan exponential runs on the 15-state block alone (30 x 30 instead of 44 x 44)."""
         span = traj["span"]
-        w_ie = self.omega_ie_n()
+        w_ie = traj["w_ie"]
         w_en = traj["w_en"]
         c_nb = traj["mat_nb_mean"]
         f = self._f_template.copy()                        # holds f[DP, DV] = I

@@ -196,7 +196,7 @@ def update(x, p, innovation, h, r):
     s = hp @ h.T + r
     # K = P H^T S^-1 through the Cholesky factor of S.
     if s.shape[0] <= 3:
-        k = hp.T @ spd_inverse(s)
+        k = hp.T @ np.array(_spd_inverse_small(s.tolist()))     # spd_inverse, its small case
     else:
         lower = np.linalg.cholesky(s)
         k = np.linalg.solve(lower.T, np.linalg.solve(lower, hp)).T
