@@ -3,9 +3,10 @@
 1. replay: `polar-gateway simulate` writes a capture of --minutes (default 10) of a 200 Hz
    STIM300 and a 10 Hz OCTANS; `polar-gateway replay CAPTURE --speed max` runs in a subprocess,
    timed from start to exit (interpreter start-up, reading, drivers, timesync, engine,
-   publications), without an output file (the summary line: the answer) and with
-   `--output FILE` (every publication as JSONL). Prints the real-time factor (captured seconds /
-   wall seconds). Then, in this process, the block replay by stage (CPU seconds of each
+   publications), without an output file (the summary line: the answer; the engine then runs
+   in a process of its own, on the second core) and with `--output FILE` (every publication as
+   JSONL). Prints the real-time factor (captured seconds / wall seconds) of each run, and the
+   best and the median. Then, in this process, the block replay by stage (CPU seconds of each
    gateway.replay_blocks step, the read of the capture separately) and the record-by-record
    replay it stands for (`replay(..., paced_only=True)`, what --speed 1|N runs), for comparison.
    --profile adds a cProfile of the block replay, by module.
@@ -50,17 +51,22 @@ def bench_replay(tmp: Path, minutes: float, runs: int, profile: bool) -> None:
     print(f"simulate: {minutes * 60:.0f} s of data in {time.perf_counter() - t0:.1f} s "
           f"({cap.stat().st_size / 1e6:.1f} MB)")
     for output in (False, True):
-        for i in range(runs):
+        walls = []
+        for i in range(runs if not output else max(1, runs // 2)):
             out = tmp / f"replay{i}.jsonl"
             extra = ["--output", str(out)] if output else []
             t0 = time.perf_counter()
             r = gateway("replay", str(cap), "--speed", "max", *extra)
             wall = time.perf_counter() - t0
+            walls.append(wall)
             s = json.loads(r.stdout.strip().splitlines()[-1])
             size = f"; {out.stat().st_size / 1e6:.0f} MB of JSONL" if output else ""
             print(f"replay --speed max{' --output' if output else ''} run {i + 1}: {s['records']} "
                   f"records in {wall:.2f} s = {s['records'] / wall:,.0f} records/s, "
                   f"{minutes * 60 / wall:.0f}x real time; phase {s['phase']}{size}")
+        walls.sort()
+        print(f"replay --speed max{' --output' if output else ''}: best {minutes * 60 / walls[0]:.0f}x, "
+              f"median {minutes * 60 / walls[len(walls) // 2]:.0f}x real time over {len(walls)} runs")
     stages(cap)
     if profile:
         profile_blocks(cap)
@@ -87,6 +93,7 @@ def stages(cap: Path) -> None:
         return lambda: setattr(cls, name, fn)
 
     B = replay_blocks.BlockReplay
+    B.engine_process = False        # the engine in this process, so that its time is seen here
     undo = [timed(capture.Capture, "record_arrays", "read the capture (record_arrays)")
             if hasattr(capture.Capture, "record_arrays") else lambda: None,
             timed(B, "_bulk_imu", "IMU: bulk decode + timesync"), timed(B, "_stamp", "  of which timesync"),
@@ -101,7 +108,9 @@ def stages(cap: Path) -> None:
     total = time.process_time() - t0
     for u in undo:
         u()
-    print(f"block replay in this process, no output: {total:.3f} s CPU (timing wrappers included)")
+    B.engine_process = True
+    print(f"block replay in this process (the engine too), no output: {total:.3f} s CPU "
+          f"(timing wrappers included)")
     for label, sec in spent.items():
         print(f"  {sec:6.3f} s  {label}")
     t0 = time.process_time()
@@ -202,7 +211,7 @@ stall_timeout_s = 10     # the emulator starts 0.5 s after the port opens: not a
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--runs", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=6)
     ap.add_argument("--record-s", type=float, default=20.0)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--skip-replay", action="store_true")

@@ -27,7 +27,9 @@ import json
 import math
 import os
 import sys
+from bisect import bisect_left
 from collections import deque
+from operator import itemgetter
 from typing import NamedTuple
 
 import numpy as np
@@ -416,8 +418,9 @@ class BlockReplay:
                                             last_of.tolist(), state)
         self._newest, self._last_state_imu, self._last_state_s = state
         marks = [(k, a + i, ("state",)) for k, i in found]
-        # stable: events of one record keep their order; a state comes after its record's items
-        return sorted(events + marks, key=lambda e: (e[1], e[2][0] == "state"))
+        # by record, stable: a record's items keep their order, and its state (the marks come
+        # after the items in the list) follows them
+        return sorted(events + marks, key=itemgetter(1))
 
     def _publish(self, ev, pairs) -> None:
         """The block's sensor publications and states in record order (a record's samples
@@ -512,41 +515,45 @@ def _state_marks(period: float, t_s: list, imu_t: list, last_of: list, state: tu
 
 def _state_marks_sorted(period: float, t_s: np.ndarray, imu_t: np.ndarray, last_of: np.ndarray,
                         state: tuple):
-    """_state_marks when the newest IMU time never goes back (None otherwise): from one state,
-    the next is the first record whose newest IMU time is a period on (an exact integer
-    threshold) or whose clock is two periods on (clock - last_s grows with the clock), both
-    found by binary search: one step per state instead of one per record."""
+    """_state_marks when the newest IMU time never goes back and the records are in time order
+    (None otherwise): from one state, the next is the first record whose newest IMU time is a
+    period on (an exact integer threshold) or whose clock is two periods on (clock - last_s
+    grows with the clock), both found by bisection: one step per state, not one per record."""
     newest0, last_imu, last_s = state
     n = len(t_s)
     have = last_of > 0
     known = 0 if newest0 is not None else (int(np.argmax(have)) if have.any() else n)
-    newest = np.full(n, np.iinfo(np.int64).min if newest0 is None else newest0, np.int64)
-    newest[have] = imu_t[last_of[have] - 1]
-    seen = newest[known:]
+    newest_a = np.full(n, np.iinfo(np.int64).min if newest0 is None else newest0, np.int64)
+    newest_a[have] = imu_t[last_of[have] - 1]
+    seen = newest_a[known:]
     if len(seen) and ((np.diff(seen) < 0).any() or (last_imu is not None and seen[0] < last_imu)):
         return None
+    if (np.diff(t_s) < 0).any():           # records out of time order (a CAN log may be)
+        return None
+    newest, clock, last_of = newest_a.tolist(), t_s.tolist(), last_of.tolist()
     step_ns = math.ceil(period * 0.999e9)  # d >= period * 0.999e9 <=> d >= this, d an integer
+    gap = 2.0 * period
     marks, i = [], 0
     while i < n:
         j = max(i, known)
         if j < n and last_imu is not None:
-            j = max(j, int(np.searchsorted(newest, last_imu + step_ns, side="left")))
-        j = min(j, _first_clock_after(t_s, i, last_s, 2.0 * period))
+            j = bisect_left(newest, last_imu + step_ns, j)
+        j = min(j, _first_clock_after(clock, i, last_s, gap))
         if j >= n:
             break
-        marks.append((int(last_of[j]), j))
-        last_s, last_imu = float(t_s[j]), (int(newest[j]) if j >= known else None)
+        marks.append((last_of[j], j))
+        last_s, last_imu = clock[j], (newest[j] if j >= known else None)
         i = j + 1
-    return marks, (int(newest[-1]) if known < n else newest0, last_imu, last_s)
+    return marks, (newest[-1] if known < n else newest0, last_imu, last_s)
 
 
-def _first_clock_after(t_s: np.ndarray, i: int, last_s: float, gap: float) -> int:
-    """The first record from i whose clock - last_s >= gap (len(t_s) if none)."""
-    n = len(t_s)
-    j = max(i, int(np.searchsorted(t_s, last_s + gap, side="left")))
-    while j > i and t_s[j - 1] - last_s >= gap:
+def _first_clock_after(clock: list, i: int, last_s: float, gap: float) -> int:
+    """The first record from i whose clock - last_s >= gap (len(clock) if none)."""
+    n = len(clock)
+    j = bisect_left(clock, last_s + gap, i)
+    while j > i and clock[j - 1] - last_s >= gap:
         j -= 1
-    while j < n and not t_s[j] - last_s >= gap:
+    while j < n and not clock[j] - last_s >= gap:
         j += 1
     return j
 

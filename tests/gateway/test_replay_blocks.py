@@ -310,3 +310,12 @@ def test_state_marks_by_binary_search_equal_the_record_by_record_rule(case):
     else:    # only when the newest IMU time goes back
         seen = [x for x in (imu[k - 1] if k else state[0] for k in last_of) if x is not None]
         assert any(b < a for a, b in zip(seen, seen[1:])) or (state[1] is not None and seen[0] < state[1])
+
+
+def test_state_marks_by_binary_search_decline_records_out_of_time_order():
+    import numpy as np
+
+    from gateway.replay_blocks import _state_marks_sorted
+    clock, imu, last_of = [0.0, 0.5, 0.3, 0.9], [10 ** 9, 2 * 10 ** 9, 3 * 10 ** 9], [1, 1, 2, 3]
+    assert _state_marks_sorted(0.1, np.array(clock), np.array(imu), np.array(last_of),
+                               (None, None, 0.0)) is None
