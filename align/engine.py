@@ -141,6 +141,7 @@ class AlignmentEngine:
         self.cfg = cfg
         self.lat, self.lon, self.alt = cfg.lat_deg * DEG, cfg.lon_deg * DEG, cfg.alt_m
         self.frame = make_frame(cfg.method)
+        self.mat_ne_site = self.frame.mat_ne(self.lat, self.lon)       # C_e^n at the site (coarse phase)
         self.mat_Ge_site = earth.mat_Ge(self.lat, self.lon)
         self.mat_ge_site = earth.mat_ge(self.lat, self.lon)
         self.sigma = float(earth.grid_angle(self.lat, self.lon))
@@ -452,9 +453,10 @@ class AlignmentEngine:
         mat_gb = _mat_from_euler_scalar(roll_deg * DEG, pitch_deg * DEG, (heading_true_deg or 0.0) * DEG)
         if self._ref_mounted:                   # C_dev^g C_b^dev; an ideal mounting needs no product
             mat_gb = np.array(mat_gb).reshape(3, 3) @ self.mat_b_ref.T
-        # the speeds as sent (three numbers): the filter stacks a step's samples with np.array
-        self._refs.append(RefSample(t=t, mat_gb=mat_gb, has_heading=heading_true_deg is not None,
-                                    speed_vessel=None if speed_vessel_mps is None else tuple(speed_vessel_mps)))
+        # the speeds as sent (three numbers): the filter stacks a step's samples with np.array;
+        # positional: RefSample(t, mat_gb, has_heading, speed_vessel) (keywords cost as much again)
+        self._refs.append(RefSample(t, mat_gb, heading_true_deg is not None,
+                                    None if speed_vessel_mps is None else tuple(speed_vessel_mps)))
 
     # ----- processing ------------------------------------------------------------------------
     def _pending_after(self, skip):
@@ -530,7 +532,7 @@ class AlignmentEngine:
     def _step_end_sigma(self):
         """1-sigma angles at the end of the step just run (the covariance only changes at steps)."""
         if self.phase == "coarse" and self.coarse_solution is not None:
-            mat_ne = self.frame.mat_ne(self.lat, self.lon)
+            mat_ne = self.mat_ne_site
             mat_nb = mat_ne @ _mat_ie(self._processed_s) @ self.coarse_solution.mat_ib0 @ mat_from_quat(self.strap.q)
             return self._sigma_deg(mat_nb, self._coarse_cov_n(self.coarse.elapsed), mat_ne)
         if self.fine is not None and self.phase in ("fine", "aligned"):
@@ -704,7 +706,7 @@ class AlignmentEngine:
         """(strapdown, its time, C_e^n, right factor, gyro bias) the attitude is propagated
         from, or None before a coarse solution."""
         if self.phase == "coarse" and self.coarse_solution is not None:
-            return (self.strap, self._processed_s, self.frame.mat_ne(self.lat, self.lon),
+            return (self.strap, self._processed_s, self.mat_ne_site,
                     self.coarse_solution.mat_ib0, np.zeros(3))
         if self.fine is not None and self.phase in ("fine", "aligned"):
             return self.fine.strap, self.fine.t, self.fine.mat_ne, np.eye(3), self.fine.bias_gyro

@@ -141,7 +141,8 @@ class FineAligner:
         self._transport_value = None
         self._transport_ok = False
         self._r_motion = {"sway": np.diag([cfg.sway_amplitude_m, cfg.sway_amplitude_m, cfg.heave_amplitude_m]) ** 2,
-                          "zero": np.eye(3) * cfg.zero_velocity_sigma_mps**2}
+                          "zero": np.eye(3) * cfg.zero_velocity_sigma_mps**2,
+                          "reference": np.eye(3) * cfg.ref_speed_noise_mps**2}     # per sample
         self.counters = {"ref_used": 0, "ref_gated": 0, "motion_gated": 0, "updates": 0}
         self.last_nis = None
         self.failed_reason = None
@@ -409,15 +410,21 @@ class FineAligner:
         self.motion_used = mode
         if mode == "reference":
             with_speed = [r for r in refs if r.speed_vessel is not None]
-            at = traj["at_query"][:, [i for i, r in enumerate(refs) if r.speed_vessel is not None]]
+            at = traj["at_query"]
+            if len(with_speed) < len(refs):                     # (usually every sample has them)
+                at = at[:, [i for i, r in enumerate(refs) if r.speed_vessel is not None]]
             surge, sway, heave = np.array([r.speed_vessel for r in with_speed]).T
             f0, f1 = at[1], at[4]                                  # forward axis, levelled
             norm = np.sqrt(f0 * f0 + f1 * f1)
             f0, f1 = f0 / norm, f1 / norm
-            v_ref = np.stack([surge * f0 + sway * -f1, surge * f1 + sway * f0, heave])
-            z = np.mean(at[12:15] - v_ref, axis=1)
+            # z = mean of v^n - v_ref^n over the samples, v_ref^n = (surge f - sway f_perp, heave)
+            dv_ref = at[12:15].copy()
+            dv_ref[0] -= surge * f0 - sway * f1
+            dv_ref[1] -= surge * f1 + sway * f0
+            dv_ref[2] -= heave
+            z = dv_ref.sum(axis=1) / len(with_speed)
             h, rows = self._h_dv, DV
-            r = np.eye(3) * c.ref_speed_noise_mps**2 / len(with_speed)
+            r = self._r_motion["reference"] / len(with_speed)
         elif mode == "sway":
             z = self.p_n
             h, rows = self._h_dp, DP
