@@ -121,10 +121,6 @@ class FineAligner:
         self._q_dyn = self.q_cont[:15, :15].copy()       # the states with dynamics (see _predict)
         self._r_one = np.eye(3) * (cfg.ref_noise_deg * DEG) ** 2
         self._eye3 = np.eye(3)
-        self._h_dv = np.zeros((3, N_STATES))
-        self._h_dv[:, DV] = np.eye(3)
-        self._h_dp = np.zeros((3, N_STATES))
-        self._h_dp[:, DP] = np.eye(3)
         self._h_att = np.zeros((3, N_STATES))              # H of the attitude measurement, w = 0
         self._h_att[:, PHI] = np.eye(3)
         self._h_att[:, PSI] = -np.eye(3)
@@ -423,24 +419,24 @@ class FineAligner:
             dv_ref[1] -= surge * f1 + sway * f0
             dv_ref[2] -= heave
             z = dv_ref.sum(axis=1) / len(with_speed)
-            h, rows = self._h_dv, DV
+            rows = DV
             r = self._r_motion["reference"] / len(with_speed)
         elif mode == "sway":
             z = self.p_n
-            h, rows = self._h_dp, DP
+            rows = DP
             r = self._r_motion["sway"]
         else:
             z = self.v_n
-            h, rows = self._h_dv, DV
+            rows = DV
             r = self._r_motion["zero"]
-        # h selects three states: h x and h P h^T are those entries
+        # H selects three states (rows): H x and H P H^T are those entries
         e = z - self.x[rows]
         s = self.p[rows, rows] + r
         self.last_nis = kalman.nis(e, s)
         if self.last_nis > kalman.chi2_quantile(c.gate_probability, 3):
             self.counters["motion_gated"] += 1
             return
-        self.x, self.p = kalman.update(self.x, self.p, e, h, r)
+        self.x, self.p = kalman.update_selected(self.x, self.p, e, rows, r)
 
     def _feedback(self):
         """Apply the estimated errors to the nominal state and reset the error state."""

@@ -206,6 +206,24 @@ def update(x, p, innovation, h, r):
     return x, 0.5 * (p + p.T)
 
 
+def update_selected(x, p, innovation, rows: slice, r):
+    """update() for an H that selects the states ``rows`` (identity there, zero elsewhere):
+    H P, H P H^T and K H are then rows, entries and columns of P and K, read instead of
+    multiplied (exactly the products' values: the other terms are exact zeros)."""
+    hp = p[rows]
+    s = hp[:, rows] + r
+    if s.shape[0] <= 3:
+        k = hp.T @ np.array(_spd_inverse_small(s.tolist()))
+    else:
+        lower = np.linalg.cholesky(s)
+        k = np.linalg.solve(lower.T, np.linalg.solve(lower, hp)).T
+    x = x + k @ innovation
+    u = _identity(len(x)).copy()
+    u[:, rows] -= k
+    p = u @ p @ u.T + k @ r @ k.T
+    return x, 0.5 * (p + p.T)
+
+
 @functools.lru_cache(maxsize=8)
 def _identity(n):
     out = np.eye(n)

@@ -34,6 +34,23 @@ def test_joseph_update_matches_the_optimal_form_and_stays_symmetric():
     np.testing.assert_array_equal(p1, p1.T)
 
 
+@pytest.mark.parametrize("rows", [slice(0, 3), slice(3, 6), slice(6, 9)])
+def test_update_of_selected_states_equals_the_general_update_bit_for_bit(rows):
+    """H selecting three states: reading rows and columns gives the very products' values."""
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal((22, 22))
+    p = a @ a.T + np.eye(22)
+    x = rng.standard_normal(22)
+    h = np.zeros((3, 22))
+    h[:, rows] = np.eye(3)
+    r = np.diag([0.5, 0.2, 0.3])
+    e = rng.standard_normal(3)
+    x_gen, p_gen = kalman.update(x, p, e, h, r)
+    x_sel, p_sel = kalman.update_selected(x, p, e, rows, r)
+    np.testing.assert_array_equal(x_sel, x_gen)
+    np.testing.assert_array_equal(p_sel, p_gen)
+
+
 @pytest.mark.parametrize("dof,table", [(1, 10.828), (2, 13.816), (3, 16.266), (6, 22.458)])
 def test_chi2_quantile_close_to_tables(dof, table):
     assert kalman.chi2_quantile(0.999, dof) == pytest.approx(table, rel=0.02)
