@@ -650,9 +650,8 @@ class AlignmentEngine:
         diff = angles[:, 1:] - angles[:, :1]
         diff[2] = [math.remainder(d, 2 * math.pi) for d in diff[2].tolist()]
         jac = diff / _SIGMA_EPS
-        var = np.diag(jac @ cov_G @ jac.T)
-        sig = np.degrees(np.sqrt(np.maximum(var, 0.0)))
-        return {"roll": float(sig[0]), "pitch": float(sig[1]), "heading": float(min(sig[2], 180.0))}
+        roll, pitch, heading = (math.degrees(math.sqrt(max(v, 0.0))) for v in np.diag(jac @ cov_G @ jac.T).tolist())
+        return {"roll": roll, "pitch": pitch, "heading": min(heading, 180.0)}
 
     def _current_attitude(self):
         """(t_s, C_b^n, C_e^n) at the newest IMU sample, or None before a coarse solution."""

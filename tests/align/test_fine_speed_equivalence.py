@@ -357,3 +357,36 @@ def test_reference_without_heading_takes_the_sins_heading():
     roll, pitch, heading = rot.euler_from_mat(without)
     assert (roll, pitch) == pytest.approx((0.015, -0.01), abs=1e-12)
     assert heading == pytest.approx(rot.euler_from_mat(mat_s)[2], abs=1e-12)
+
+
+# ----- engine read-outs ----------------------------------------------------------------------
+def _sigma_deg_one_at_a_time(eng, mat_nb, cov_n, mat_ne):
+    """AlignmentEngine._sigma_deg as it was: each perturbed attitude and its angles on its own."""
+    mat_Gn = eng.mat_Ge_site @ mat_ne.T
+    mat_Gb = mat_Gn @ mat_nb
+    cov_G = mat_Gn @ cov_n @ mat_Gn.T
+    base = np.array(rot.euler_from_mat(mat_Gb))
+    jac = np.zeros((3, 3))
+    eps = 1e-7
+    for i in range(3):
+        d = np.zeros(3)
+        d[i] = eps
+        diff = np.array(rot.euler_from_mat((np.eye(3) + rot.skew(d)) @ mat_Gb)) - base
+        diff[2] = math.remainder(diff[2], 2 * math.pi)
+        jac[:, i] = diff / eps
+    sig = np.degrees(np.sqrt(np.maximum(np.diag(jac @ cov_G @ jac.T), 0.0)))
+    return {"roll": float(sig[0]), "pitch": float(sig[1]), "heading": float(min(sig[2], 180.0))}
+
+
+def test_sigma_from_the_stacked_perturbations_is_bit_identical():
+    """The finite-difference Jacobian steps in the last bit of the angles (4.4e-9 of the heading
+    row at 3 rad), so its fast form must give the very same bits, not just close ones."""
+    from align.engine import AlignmentEngine, EngineConfig
+    eng = AlignmentEngine(EngineConfig(lat_deg=85.0, lon_deg=10.0))
+    mat_ne = eng.frame.mat_ne(eng.lat, eng.lon)
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        mat_nb = rot.mat_from_euler(*rng.normal(0.0, 0.1, 2), rng.uniform(0.0, 2.0 * np.pi))
+        a = rng.standard_normal((3, 3)) * 1e-4
+        cov_n = a @ a.T
+        assert eng._sigma_deg(mat_nb, cov_n, mat_ne) == _sigma_deg_one_at_a_time(eng, mat_nb, cov_n, mat_ne)
