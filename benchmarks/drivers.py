@@ -7,7 +7,8 @@ Run: python3 benchmarks/drivers.py [--scale 0.2]
   streaming path (framer + parser + cycle assembly into AttitudeSample objects) and our
   vectorised bulk path (``feed_arrays``: same checks and counters, column arrays); and OCTANS
   cycles (``encode_cycle`` "octans_std1": HEHDT PHTRO PHLIN PHSPD PHINF, about 125 bytes) one
-  read per cycle, as the simulator writes them and a replay feeds them. Both against
+  read per cycle, as the simulator writes them and a replay feeds them (also with an idle
+  ``flush()`` after each read). Both against
   ``pynmea2.parse(check=True)`` on the same sentences (already split into strings for it).
 - CAN: our assembler (cantools decode + sample assembly) against cantools' own
   ``Database.decode_message`` on the same frames.
@@ -147,6 +148,15 @@ def bench_nmea(n: int) -> None:
     r_cycle = row("octans-nmea feed: one read per cycle", k, t_cycle,
                   f"{sum(map(len, reads)) / len(reads):.0f}-byte reads of 5 sentences: "
                   f"{t_cycle / len(reads) * 1e6:.1f} us/read, {t_cycle / k * 1e6:.2f} us/sentence")
+
+    def per_cycle_flush():            # the replay's idle flush after each read
+        p = OctansNmeaParser()
+        got = sum(len(p.feed(r)) + len(p.flush()) for r in reads)
+        assert got == len(reads) and p.counters["frames"] == k
+
+    t_flush = best(per_cycle_flush, 5)
+    row("octans-nmea feed + flush: one read per cycle", k, t_flush,
+        f"{t_flush / len(reads) * 1e6:.1f} us/read (an idle flush after each read)")
     t_ref = best(theirs(cycle_text), 5)
     r_cref = row("pynmea2.parse(check=True), same sentences", k, t_ref,
                  f"{t_ref / k * 1e6:.2f} us/sentence (PH* only split, not converted)")

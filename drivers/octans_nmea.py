@@ -24,10 +24,12 @@ Within a cycle, a later sentence overwrites a field an earlier one set; an empty
 nothing (it never becomes 0).
 
 Read paths of ``feed`` (same samples and counters whichever is taken, for any chunking; see
-tests/drivers/test_octans_nmea_equivalence.py): the span of whole lines of a read, from its
-first '$' to its last CR LF, is checked at once (``clean_lines_py`` / ``clean_lines_np``); a
-clean span of HDT and ROT lines of ``column_min_bytes`` or more is parsed as columns and its
-cycles built from them (``talker_columns``), another clean span line by line; a span with any
+tests/drivers/test_octans_nmea_equivalence.py and test_octans_nmea_speedpaths.py): the span of
+whole lines of a read, from its first '$' to its last CR LF, is checked for clean lines; a clean
+span of HDT and ROT lines of ``column_min_bytes`` or more is parsed as columns and its cycles
+built from them (``talker_columns``), another clean span line by line (short spans: checked and
+dispatched in one pass, ``_clean_lines``, which hands the rest of the span to the general
+framer at the first line that fails a check; long ones: ``clean_lines_np``); a span with any
 doubt, and the bytes around it, go through the general framer (``frame_sentences_py`` /
 ``frame_sentences``), which decides every byte.
 """
@@ -93,6 +95,7 @@ class RangeError(ValueError):
 
 
 _NUMBER_CHARS = "0123456789.+-"
+_DIGITS_DOT = "0123456789."
 _HEX_CHARS = "0123456789ABCDEFabcdef"
 
 
@@ -158,10 +161,23 @@ def _neg(value: float | None) -> float | None:
 # Each handler returns a dict of AttitudeSample fields (None values are dropped later), with
 # "extra" (dict) and "flags" (list) merged, and "invalid" (bool) making the sample invalid.
 
+# The handlers of the common sentences (HDT, PHTRO, PHLIN, PHSPD, PHINF) spell _num, _heading,
+# _angle and _hex out (one syntax check over all their numbers, then float()): the same
+# outcome, and every syntax error (FieldError, ValueError) is still found before any range
+# error (RangeError), which decides the counter. Those of HDT, PHTRO, PHLIN and PHSPD (_PLAIN)
+# leave empty fields out instead of returning None for them, so that _add can merge them with
+# one dict update.
+
 def _hdt(f, product):
-    if f[2] != "T":
-        raise FieldError(f[2])
-    return {"heading_true_deg": _heading(_num(f[1]))}
+    text = f[1]
+    if f[2] != "T" or text.strip(_NUMBER_CHARS):
+        raise FieldError(f[2] + text)
+    if not text:
+        return {}
+    value = float(text)
+    if not 0.0 <= value <= 360.0:
+        raise RangeError(value)
+    return {"heading_true_deg": 0.0 if value == 360.0 else value}
 
 
 def _ths(f, product):
@@ -185,26 +201,56 @@ def _rot(f, product):
 
 
 def _phtro(f, product):
-    pitch, pitch_letter, roll, roll_letter = _num(f[1]), f[2], _num(f[3]), f[4]
+    pitch_text, pitch_letter, roll_text, roll_letter = f[1], f[2], f[3], f[4]
     if pitch_letter not in ("M", "P") or roll_letter not in ("T", "B"):
         raise FieldError(pitch_letter + roll_letter)
-    if (f[1][:1] in "+-" and f[1]) or (f[3][:1] in "+-" and f[3]):
-        raise FieldError("signed magnitude")
+    # magnitudes: a sign is an error wherever it is (first: signed magnitude; elsewhere not a
+    # number), so digits and '.' only
+    if (pitch_text + roll_text).strip(_DIGITS_DOT):
+        raise FieldError(pitch_text + roll_text)
+    pitch = float(pitch_text) if pitch_text else None
+    roll = float(roll_text) if roll_text else None
     # conventions.md: pitch +mag for M (bow up), -mag for P; roll +mag for T, -mag for B.
-    if pitch is not None and pitch_letter == "P":
-        pitch = -pitch
-    if roll is not None and roll_letter == "B":
-        roll = -roll
-    return {"pitch_deg": _angle(pitch, 90.0), "roll_deg": _angle(roll, 180.0)}
+    if pitch is not None:
+        if pitch_letter == "P":
+            pitch = -pitch
+        if not -90.0 <= pitch <= 90.0:
+            raise RangeError(pitch)
+    if roll is not None:
+        if roll_letter == "B":
+            roll = -roll
+        if not -180.0 <= roll <= 180.0:
+            raise RangeError(roll)
+    if pitch is None or roll is None:
+        return _set({"pitch_deg": pitch, "roll_deg": roll})
+    return {"pitch_deg": pitch, "roll_deg": roll}
 
 
 def _phlin(f, product):
-    return {"surge_m": _num(f[1]), "sway_m": _num(f[2]), "heave_m": _num(f[3])}
+    a, b, c = f[1], f[2], f[3]
+    if (a + b + c).strip(_NUMBER_CHARS):
+        raise FieldError(a + b + c)
+    if a and b and c:
+        return {"surge_m": float(a), "sway_m": float(b), "heave_m": float(c)}
+    return _set({"surge_m": float(a) if a else None, "sway_m": float(b) if b else None,
+                 "heave_m": float(c) if c else None})
 
 
 def _phspd(f, product):
-    return {"surge_speed_mps": _num(f[1]), "sway_speed_mps": _num(f[2]),
-            "heave_speed_mps": _num(f[3])}
+    a, b, c = f[1], f[2], f[3]
+    if (a + b + c).strip(_NUMBER_CHARS):
+        raise FieldError(a + b + c)
+    if a and b and c:
+        return {"surge_speed_mps": float(a), "sway_speed_mps": float(b),
+                "heave_speed_mps": float(c)}
+    return _set({"surge_speed_mps": float(a) if a else None,
+                 "sway_speed_mps": float(b) if b else None,
+                 "heave_speed_mps": float(c) if c else None})
+
+
+def _set(values: dict) -> dict:
+    """The values that are not None (what the cycle merge keeps)."""
+    return {k: v for k, v in values.items() if v is not None}
 
 
 def _phcmp(f, product):
@@ -220,10 +266,17 @@ def _phcmp(f, product):
 
 
 def _phinf(f, product):
-    if len(f[1]) != 8:
-        raise FieldError(f[1])
-    word = _hex(f[1])
-    flags, invalid = status_flags(word, product)
+    return _phinf_values(f[1], product)
+
+
+@functools.lru_cache(maxsize=256)     # a device repeats its status word cycle after cycle
+def _phinf_values(text: str, product: str) -> dict:
+    """_phinf's values; one dict shared by every call with the same word (its readers, _add
+    and feed_arrays, never change a handler's values)."""
+    if len(text) != 8 or text.strip(_HEX_CHARS):
+        raise FieldError(text)
+    word = int(text, 16)
+    flags, invalid = _status_flags(word, product)
     return {"flags": flags, "invalid": invalid, "extra": {"status_word": word}}
 
 
@@ -304,6 +357,9 @@ SENTENCES = {
     "PIXSE,STATUS": (_status, 4), "PIXSE,ALGSTS": (_algsts, 4),
 }
 _TALKER_SENTENCES = ("HDT", "THS", "ROT")
+# keys whose handler returns only plain sample fields (no "extra", "flags" or "invalid"), and
+# never None (an empty field is left out)
+_PLAIN = frozenset(("HDT", "PHTRO", "PHLIN", "PHSPD"))
 
 
 def sentence_key(fields: list[str]) -> str:
@@ -593,37 +649,26 @@ def _prefix_xor(data: bytes) -> bytes:
     """
     n = len(data)
     x = int.from_bytes(data, "little")
-    shift = 8
+    x ^= x << 8                           # the steps of a read of up to 128 bytes, unrolled
+    x ^= x << 16
+    x ^= x << 32
+    x ^= x << 64
+    x ^= x << 128
+    x ^= x << 256
+    x ^= x << 512
+    shift = 1024
     while shift < 8 * n:
         x ^= x << shift
         shift <<= 1
-    return (x & ((1 << 8 * n) - 1)).to_bytes(n, "little")
-
-
-def clean_lines_py(span: bytes, max_line: int) -> list[str] | None:
-    """The lines of ``span`` ('$' ... CR LF), decoded, without the CR LF, when every one is a
-    sentence that passes every framing check of ``frame_sentences`` (so each is one OK
-    candidate), else None. Pure Python, for short reads."""
-    k = span.count(b"\r\n")
-    if not _only_lines(span, k):
-        return None
-    lines = span.decode("ascii").split("\r\n")
-    lines.pop()                       # the span ends in CR LF: an empty last piece
-    xor = _prefix_xor(span)
-    pos = 0
-    for line in lines:
-        n = len(line)
-        # the text between '$' and '*' is xor[pos + 1 .. pos + n - 4]
-        if (n < 5 or n > max_line or line[-3] != "*"
-                or _HEX_PAIR.get(line[-2:]) != xor[pos + n - 4] ^ xor[pos]):
-            return None
-        pos += n + 2
-    return lines
+    # bytes from n on (the shifted-out high part) are never read: no mask
+    return x.to_bytes(max(n, (x.bit_length() + 7) >> 3), "little")
 
 
 def clean_lines_np(span: bytes, max_line: int):
-    """``clean_lines_py`` with numpy, for long spans (_prefix_xor grows as n log n): (uint8
-    array, index of each line's '$', index of its CR) or None."""
+    """For a long span (_prefix_xor grows as n log n): (uint8 array, index of each line's '$',
+    index of its CR) when every line of ``span`` ('$' ... CR LF) is a sentence that passes
+    every framing check of ``frame_sentences`` (so each is one OK candidate), else None. Short
+    spans are checked line by line as they are dispatched (``OctansNmeaParser._clean_lines``)."""
     k = span.count(b"\r\n")
     if not _only_lines(span, k):
         return None
@@ -642,6 +687,8 @@ def clean_lines_np(span: bytes, max_line: int):
 
 
 _HDT_ROT = np.array(["HDT", "ROT"], object)
+# _LINE_XOR indexed by the two checksum digits read as one little-endian u16: h1 + 256 * h2
+_LINE_XOR16 = np.ascontiguousarray(_LINE_XOR.T).ravel()
 
 
 @functools.lru_cache(maxsize=None)
@@ -654,10 +701,10 @@ def _talker_span_pattern(max_line: int) -> re.Pattern | None:
         return None
     width = max_line - 12
     line = (rb"\$[\x20-\x23\x25-\x2b\x2d-\x4f\x51-\x7e][\x20-\x23\x25-\x2b\x2d-\x7e]"
-            rb"(?:HDT,[0-9.]{1,%d},T|ROT,[0-9.+-]{1,%d},A)\*[0-9A-Fa-f]{2}\r\n" % (width, width))
-    # atomic: a line can match only one way (it ends at its CR LF), and not keeping
-    # backtracking points makes the match a third cheaper
-    return re.compile(rb"(?>%s)*" % line)
+            rb"(?:HDT,[0-9.]{1,%d}+,T|ROT,[0-9.+-]{1,%d}+,A)\*[0-9A-Fa-f]{2}\r\n" % (width, width))
+    # atomic and possessive: a line can match only one way (it ends at its CR LF), and not
+    # keeping backtracking points makes the match a third cheaper
+    return re.compile(rb"(?>%s)*+" % line)
 
 
 def talker_columns(span: bytes, max_line: int):
@@ -670,11 +717,16 @@ def talker_columns(span: bytes, max_line: int):
     pattern = _talker_span_pattern(max_line)
     if pattern is None or not pattern.fullmatch(span):
         return None
-    arr = np.frombuffer(span, np.uint8)
-    start = np.flatnonzero(arr == 36)     # one '$' per line, at its start
-    end = np.append(start[1:], arr.size)
-    # one XOR per whole line (CR LF included): the checksum digits are folded into _LINE_XOR
-    if not (np.bitwise_xor.reduceat(arr, start) == _LINE_XOR[arr[end - 4], arr[end - 3]]).all():
+    buf = span + b"$"                     # a sentinel: every line ends at the next '$'
+    arr = np.frombuffer(buf, np.uint8)
+    dollars = (arr == 36).nonzero()[0]    # one '$' per line, at its start, then the sentinel
+    start, end = dollars[:-1], dollars[1:]
+    # one XOR per whole line (CR LF included; the sentinel is a segment of its own): the
+    # checksum digits h1 h2, 4 and 3 bytes before the next '$', are read as one little-endian
+    # u16 (an unaligned view with a 1-byte stride) and folded into _LINE_XOR16
+    xor = np.bitwise_xor.reduceat(arr, dollars)
+    pairs = np.ndarray((arr.size - 1,), "<u2", buf, 0, (1,))
+    if not (xor[:-1] == _LINE_XOR16[pairs[end - 4]]).all():
         return None
     try:                                  # two commas per line: every other piece is a number
         values = list(map(float, span.split(b",")[1::2]))
@@ -716,8 +768,8 @@ class OctansNmeaParser:
                                      "truncated", "too_long")
         self._buf = b""
         self._lost = False
-        self._cycle: dict | None = None
-        self._seen: set[str] = set()
+        self._cycle: dict | None = None   # the pending cycle's sample fields (see _add)
+        self._sentences: list[str] = []   # and its sentence keys
 
     @property
     def buffered(self) -> int:
@@ -741,7 +793,12 @@ class OctansNmeaParser:
             if not self._feed_clean(span, out):
                 self._feed_framed(span, out)
             rest = buf[hi:]
-        self._buf = rest[self._feed_framed(rest, out):] if rest else b""
+        if not rest:
+            self._buf = b""
+        elif rest[0] == 36 and len(rest) <= self.max_line and not _TERM.search(rest, 1):
+            self._buf = rest              # the start of a sentence ('$', no end yet): waits
+        else:
+            self._buf = rest[self._feed_framed(rest, out):]
         return out
 
     def _feed_framed(self, buf: bytes, out: list) -> int:
@@ -779,12 +836,14 @@ class OctansNmeaParser:
             if columns is not None and self._talker_cycles(columns, out):
                 return True
         if len(span) < SMALL_BUFFER:
-            lines = clean_lines_py(span, self.max_line)
-            if lines is None:
+            k = span.count(b"\r\n")
+            if not _only_lines(span, k):
                 return False
-            self._count_lines(len(lines))
-            for line in lines:
-                self._dispatch(line[1:-3], len(line), out)
+            lines = span.decode("ascii").split("\r\n")
+            lines.pop()                   # the span ends in CR LF: an empty last piece
+            done = self._clean_lines(lines, _prefix_xor(span), out)
+            if done < len(span):          # a line failed a check: the general framer decides
+                self._feed_framed(span[done:], out)   # from it (framing is local)
             return True
         lines = clean_lines_np(span, self.max_line)
         if lines is None:
@@ -825,6 +884,77 @@ class OctansNmeaParser:
         self._lost = True
 
     # -- sentences ---------------------------------------------------------------------------
+    def _clean_lines(self, lines: list[str], xor: bytes, out: list) -> int:
+        """The lines ('$' text '*hh', no CR LF) of a short span that passed ``_only_lines``,
+        each checked (5 to ``max_line`` long, '*hh' with the XOR of the text; ``xor``: the
+        span's ``_prefix_xor``), so that it is one OK candidate of ``frame_sentences``, and
+        dispatched as ``_dispatch`` and ``_add`` do, inlined: the same outcome, counters and
+        cycles, about a quarter cheaper a read (the common case of the short reads a replay or a
+        live port gives). It stops at the first line that fails a check (the general framer
+        decides from there) and returns the index in the span where it stopped."""
+        c = self.counters
+        product, leader, max_line = self.product, self.cycle_leader, self.max_line
+        routes, hex_pair = _ROUTES, _HEX_PAIR
+        add = self._add
+        # every good sentence goes through _add, the hook a subclass may watch: the inline
+        # copy of it (when a cycle is pending) only when it is this class's own
+        inline = type(self)._add is OctansNmeaParser._add
+        lost, cyc = self._lost, self._cycle
+        pos = bad = bad_bytes = 0
+        for done, line in enumerate(lines):
+            n = len(line)
+            # the text between '$' and '*' is xor[pos + 1 .. pos + n - 4]
+            if (n < 5 or n > max_line or line[-3] != "*"
+                    or hex_pair.get(line[-2:]) != xor[pos + n - 4] ^ xor[pos]):
+                break
+            pos += n + 2
+            fields = line[1:-3].split(",")
+            key, handler, min_fields = routes.get(fields[0]) or _route(fields)
+            if handler is None:
+                c["unknown"] += 1
+                bad += 1                  # not a frame, but its bytes are frame bytes
+                continue
+            try:
+                if len(fields) < min_fields:
+                    raise FieldError("too few fields")
+                values = handler(fields, product)
+            except RangeError:
+                c["out_of_range"] += 1
+            except (FieldError, ValueError):
+                c["field_errors"] += 1
+            else:
+                if lost:
+                    c["resyncs"] += 1
+                    lost = False
+                if inline and cyc is not None:    # _add, spelt out
+                    sentences = self._sentences
+                    if key == leader if leader is not None else key in sentences:
+                        out.append(self._emit_sample())
+                        cyc = self._cycle = {"extra": {}}
+                        self._sentences = [key]
+                    else:
+                        sentences.append(key)
+                    if key in _PLAIN:
+                        cyc.update(values)
+                    else:
+                        _merge(cyc, values)
+                    continue
+                add(key, values, out)
+                cyc = self._cycle
+                continue
+            bad += 1                      # a field or range error: dropped
+            bad_bytes += n
+            lost = True
+        else:
+            done = len(lines)
+        self._lost = lost
+        c["sentences"] += done            # each followed by its CR LF
+        c["separator_bytes"] += 2 * done
+        c["frames"] += done - bad
+        c["frame_bytes"] += pos - 2 * done - bad_bytes
+        c["discarded_bytes"] += bad_bytes
+        return pos
+
     def _dispatch(self, text: str, nbytes: int, out: list) -> None:
         """A framed, checksum-valid, printable sentence (between '$' and '*')."""
         c = self.counters
@@ -868,6 +998,8 @@ class OctansNmeaParser:
         it built from the columns, the lines before the first and from the last cycle start
         one by one. False (nothing done) when it holds no whole cycle."""
         rot, values, start, cr = columns
+        if self.cycle_leader == "HDT" and _CLASS_DEFAULTS:
+            return self._hdt_led_cycles(columns, out)
         keys = _HDT_ROT[rot.view(np.int8)].tolist()
         bounds = self._cycle_starts(rot, keys)
         if len(bounds) < 2:
@@ -890,6 +1022,35 @@ class OctansNmeaParser:
             self._accept(key, value, n, out)
         return True
 
+    def _hdt_led_cycles(self, columns, out: list) -> bool:
+        """``_talker_cycles`` with ``cycle_leader`` "HDT" (the usual gyrocompass set-up), which
+        needs no list of keys: a cycle is an HDT line and the ROT lines after it, the lines
+        before the first HDT continue the pending cycle (all ROT), the last HDT and its ROTs
+        open the next one."""
+        rot, values, start, cr = columns
+        bounds = (~rot).nonzero()[0].tolist()
+        if len(bounds) < 2:
+            return False
+        self._count_lines(len(values))
+        first, last = bounds[0], bounds[-1]
+        accept = self._accept
+        for i in range(first):            # they continue the pending cycle
+            accept("ROT", {"extra": {"rate_of_turn_dpm": values[i]}},
+                   int(cr[i] - start[i]), out)
+        out.extend(self._emit())          # a cycle ends where the first whole one starts
+        c = self.counters
+        c["frames"] += last - first       # lines back to back: '$' .. CR, then LF
+        c["frame_bytes"] += int(cr[last - 1] + 2 - start[first]) - 2 * (last - first)
+        samples = _hdt_led_samples(values, bounds)
+        c["samples"] += len(samples)
+        out.extend(samples)
+        # (a resync, if bytes were lost before, is counted by the first tail line's _accept)
+        tail = cr[last:] - start[last:]
+        accept("HDT", {"heading_true_deg": values[last]}, int(tail[0]), out)
+        for i in range(last + 1, len(values)):     # they open the next pending cycle
+            accept("ROT", {"extra": {"rate_of_turn_dpm": values[i]}}, int(tail[i - last]), out)
+        return True
+
     def _cycle_starts(self, rot: np.ndarray, keys: list[str]) -> list[int]:
         """Lines that start a new cycle (``_add``'s rule, from the current pending cycle)."""
         leader = self.cycle_leader
@@ -897,7 +1058,7 @@ class OctansNmeaParser:
             if leader == "HDT":
                 return np.flatnonzero(~rot).tolist()
             return np.flatnonzero(rot).tolist() if leader == "ROT" else []
-        seen = set(self._seen)
+        seen = set(self._sentences) if self._cycle is not None else set()
         bounds = []
         for i, key in enumerate(keys):
             if key in seen:
@@ -990,77 +1151,140 @@ class OctansNmeaParser:
     # -- cycles ------------------------------------------------------------------------------
     def _add(self, key: str, values: dict, out: list) -> None:
         """A good sentence's handler values into the cycle (after emitting the cycle it ends):
-        a later value overwrites, None sets nothing, flags are kept once in order of arrival."""
+        a later value overwrites, None sets nothing, flags are kept once in order of arrival.
+
+        The pending cycle is the dict of the fields its sample will have: "extra" always, the
+        plain fields set so far, "flags" (a list) once a flag is set, "valid" (False) once a
+        sentence says invalid; its sentence keys are ``_sentences``."""
         cyc = self._cycle
-        if cyc is not None and (key == self.cycle_leader if self.cycle_leader is not None
-                                else key in self._seen):
-            out.extend(self._emit())
-            cyc = None
-        if cyc is None:
-            cyc = self._cycle = {"flags": [], "extra": {}, "invalid": False, "sentences": []}
-        self._seen.add(key)
-        cyc["sentences"].append(key)
-        for name, value in values.items():
-            if value is None:
-                continue
-            if name not in _MERGED:
-                cyc[name] = value
-            elif name == "extra":
-                extra = cyc["extra"]
-                for k, v in value.items():
-                    if v is not None:
-                        extra[k] = v
-            elif name == "flags":
-                flags = cyc["flags"]
-                for flag in value:
-                    if flag not in flags:
-                        flags.append(flag)
+        if cyc is not None:
+            sentences = self._sentences
+            if key == self.cycle_leader if self.cycle_leader is not None else key in sentences:
+                out.append(self._emit_sample())
+                cyc = None
             else:
-                cyc["invalid"] |= value
+                sentences.append(key)
+        if cyc is None:
+            cyc = self._cycle = {"extra": {}}
+            self._sentences = [key]
+        if key in _PLAIN:
+            cyc.update(values)
+        else:
+            _merge(cyc, values)
 
     def _emit(self) -> list[AttitudeSample]:
+        """The pending cycle's sample, if there is one."""
+        return [] if self._cycle is None else [self._emit_sample()]
+
+    def _emit_sample(self) -> AttitudeSample:
         cyc = self._cycle
-        if cyc is None:
-            return []
         self._cycle = None
-        self._seen = set()
-        sample = _cycle_sample(cyc)
-        self.counters["samples"] += 1
-        if not sample.valid:
-            self.counters["invalid"] += 1
-        return [sample]
+        c = self.counters
+        c["samples"] += 1
+        if "valid" in cyc:                # only ever False
+            c["invalid"] += 1
+        return _cycle_sample(cyc, self._sentences)
 
 
 _MERGED = frozenset(("extra", "flags", "invalid"))
 
 
-def _cycle_sample(cyc: dict) -> AttitudeSample:
-    flags = cyc.pop("flags")
-    extra = cyc.pop("extra")
-    extra["sentences"] = cyc.pop("sentences")
-    valid = not cyc.pop("invalid")
-    return AttitudeSample(valid=valid, flags=tuple(flags), extra=extra, **cyc)
+def _merge(cyc: dict, values: dict) -> None:
+    """A handler's values into a pending cycle of ``_add``: see there."""
+    if values.keys() == _PHINF_KEYS:      # PHINF (and any flags + invalid + extra), quicker
+        if values["flags"]:
+            _merge_flags(cyc, values["flags"])
+        if values["invalid"]:
+            cyc["valid"] = False
+        if values["extra"]:
+            _merge_extra(cyc["extra"], values["extra"])
+        return
+    for name, value in values.items():
+        if value is None:
+            continue
+        if name not in _MERGED:
+            cyc[name] = value
+        elif name == "extra":
+            _merge_extra(cyc["extra"], value)
+        elif name == "flags":
+            if value:
+                _merge_flags(cyc, value)
+        elif value:                       # "invalid"
+            cyc["valid"] = False
+
+
+_PHINF_KEYS = {"flags": 0, "invalid": 0, "extra": 0}.keys()
+
+
+def _merge_extra(extra: dict, value: dict) -> None:
+    for k, v in value.items():
+        if v is not None:
+            extra[k] = v
+
+
+def _merge_flags(cyc: dict, value) -> None:
+    flags = cyc.get("flags")
+    if flags is None:
+        flags = cyc["flags"] = []
+    for flag in value:
+        if flag not in flags:
+            flags.append(flag)
+
+# True when every AttitudeSample field but ``extra`` has its default as a class attribute (a
+# plain dataclass without __post_init__): a new object then equals AttitudeSample(**given) once
+# the given fields and ``extra`` are stored, whatever the others. _cycle_sample and
+# _hdt_led_samples store only those (0.3 us a sample less than the class call); without it,
+# the class call.
+_CLASS_DEFAULTS = (not hasattr(AttitudeSample, "__slots__")
+                   and not hasattr(AttitudeSample, "__post_init__")
+                   and all(f.name == "extra"
+                           or (f.default is not dataclasses.MISSING
+                               and AttitudeSample.__dict__.get(f.name, f) is f.default)
+                           for f in dataclasses.fields(AttitudeSample)))
+
+
+def _cycle_sample(cyc: dict, sentences: list[str]) -> AttitudeSample:
+    """The sample of a pending cycle of ``_add`` (the dict is consumed): its fields, flags as a
+    tuple, extra with the sentences last."""
+    cyc["extra"]["sentences"] = sentences
+    flags = cyc.get("flags")
+    if flags is not None:
+        cyc["flags"] = tuple(flags)
+    if not _CLASS_DEFAULTS:
+        return AttitudeSample(**cyc)
+    sample = _new_object(AttitudeSample)
+    sample.__dict__ = cyc                 # the handlers' keys are field names
+    return sample
+
+
+_new_object = object.__new__
 
 
 def _sample_maker(*given: str):
     """A function (*given values) -> AttitudeSample equal to ``AttitudeSample(**given)``
-    (every other field at its default), that allocates the object and stores its slots
-    itself: 190 ns against 350 ns for the class call with all fields by position, on a line
-    run once per cycle. Generated from the dataclass fields, so it follows the class; a class that
-    is not a plain slots dataclass (``__post_init__``, no slots) gets the class call."""
-    fields = dataclasses.fields(AttitudeSample)
-    if hasattr(AttitudeSample, "__post_init__") or not hasattr(AttitudeSample, "__slots__"):
-        return lambda *values: AttitudeSample(**dict(zip(given, values)))
-    env = {"_new": object.__new__, "_cls": AttitudeSample}
+    (every other field at its default), that allocates the object and stores the fields itself,
+    on a line run once per cycle. AttitudeSample is a plain dataclass whose defaults are class
+    attributes, so only the given fields (and those with a default factory) are stored: 0.11 us
+    against 0.35 us for the class call (0.19 us when it was a slots class and every slot had to
+    be stored). Generated from the dataclass fields, so it follows the class; a class with a
+    ``__post_init__`` gets the class call."""
+    cls = AttitudeSample
+    if hasattr(cls, "__post_init__"):
+        return lambda *values: cls(**dict(zip(given, values)))
+    slots = hasattr(cls, "__slots__")
+    env = {"_new": object.__new__, "_cls": cls}
     body = []
-    for f in fields:
+    for f in dataclasses.fields(cls):
         if f.name in given:
             value = f.name
-        elif f.default in (None, True, False) or (type(f.default) is tuple and not f.default):
-            value = repr(f.default)       # a constant: cheaper than a global
         elif f.default is not dataclasses.MISSING:
-            env["_default_" + f.name] = f.default
-            value = "_default_" + f.name
+            if not slots and cls.__dict__.get(f.name, dataclasses.MISSING) is f.default:
+                continue                  # the class attribute is the default
+            if f.default in (None, True, False) or (type(f.default) is tuple and not f.default):
+                value = repr(f.default)   # a constant: cheaper than a global
+            else:
+                env["_default_" + f.name] = f.default
+                value = "_default_" + f.name
         else:
             env["_factory_" + f.name] = f.default_factory
             value = f"_factory_{f.name}()"
@@ -1089,6 +1313,22 @@ def _talker_samples(values: list, keys: list[str], bounds: list[int]) -> list[At
              make(None if b - a == 1 else values[b - 1],
                   {"rate_of_turn_dpm": values[a], "sentences": keys[a:b]}))
             for a, b in zip(bounds, bounds[1:])]
+
+
+def _hdt_led_samples(values: list, bounds: list[int]) -> list[AttitudeSample]:
+    """``_talker_samples`` when every cycle [bounds[j], bounds[j + 1]) is an HDT line and then
+    only ROT lines (``cycle_leader`` "HDT"): heading from the HDT, extra rate_of_turn_dpm from
+    the last ROT, then extra sentences. Needs ``_CLASS_DEFAULTS``."""
+    new, cls = object.__new__, AttitudeSample
+    samples = [new(cls) for _ in range(len(bounds) - 1)]
+    for sample, a, b in zip(samples, bounds, bounds[1:]):
+        sample.heading_true_deg = values[a]
+        n = b - a
+        sample.extra = (
+            {"sentences": ["HDT"]} if n == 1 else
+            {"rate_of_turn_dpm": values[b - 1], "sentences": ["HDT", "ROT"]} if n == 2 else
+            {"rate_of_turn_dpm": values[b - 1], "sentences": ["HDT"] + ["ROT"] * (n - 1)})
+    return samples
 
 
 def parse_sentence(line: bytes | str, product: str = "octans") -> AttitudeSample | None:

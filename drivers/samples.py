@@ -29,9 +29,17 @@ class ImuSample:
     extra: dict = field(default_factory=dict)  # anything else decoded (inclinometer, raw status)
 
 
-@dataclass(slots=True)
+@dataclass
 class AttitudeSample:
-    """One attitude-reference (OCTANS/PHINS) output cycle, in our conventions."""
+    """One attitude-reference (OCTANS/PHINS) output cycle, in our conventions.
+
+    Not a slots class (unlike ImuSample), on purpose: its plain defaults then stay class
+    attributes, so the NMEA driver's per-cycle makers (``octans_nmea._sample_maker``) store
+    only the two or three fields a cycle sets, not all 18 (0.11 us against 0.19 us a sample,
+    at up to a few hundred thousand samples a second in bulk reads). Fields, ``==``, ``repr``
+    and ``dataclasses.fields`` are those of the class either way; every default is immutable
+    (``extra`` has a factory), so no sample can change another's.
+    """
 
     t_host_ns: int | None = None          # CLOCK_REALTIME ns of arrival minus latency
     t_sensor: float | None = None         # s, device time (UTC of day or validity time), if sent
@@ -52,3 +60,10 @@ class AttitudeSample:
     valid: bool = True                    # False when the device flags heading/roll/pitch invalid
     flags: tuple[str, ...] = ()           # named status bits that are set
     extra: dict = field(default_factory=dict)  # anything else decoded (position, speeds, ...)
+
+
+# CPython (3.11+) shares one attribute-key table among a class's instances, laid out by the
+# first instance's stores. Made here by the class itself, so it is in field order: when a
+# driver's maker (octans_nmea._sample_maker), storing only two or three fields, made the first
+# one, every sample later built by the class was 10-15 % slower to make and compare.
+AttitudeSample()
