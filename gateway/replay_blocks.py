@@ -367,12 +367,15 @@ class BlockReplay:
         items: list = []
         pipe.zio = proxy
         try:
-            for r in recs.tolist():
-                self.data_time["s"] = float(self.t_s[r])
+            data, start, end, runners = self.data, self.start, self.end, self.runners
+            for r, t, dev, ns in zip(recs.tolist(), self.t_s[recs].tolist(), self.dev[recs].tolist(),
+                                     self.log_ns[recs].tolist()):
+                self.data_time["s"] = t
                 pipe.collect = collected = []
                 proxy.record = r
-                self.runners[self.dev[r]].on_data(self.data[self.start[r]:self.end[r]], int(self.log_ns[r]))
-                items.extend((r, item) for item in collected)
+                runners[dev].on_data(data[start[r]:end[r]], ns)
+                for item in collected:
+                    items.append((r, item))
         finally:
             pipe.collect = None
             pipe.zio = self.queue
