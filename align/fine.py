@@ -275,7 +275,8 @@ class FineAligner:
         np.add(wq[0] * y[0] + wq[1] * y[1], y[2], out=mat_q)
         # The navigation frame turns with the transport rate (tan L lives here for 'conventional').
         self.mat_ne = _mat_from_quat_scalar(_quat_from_rotvec_scalar(*(-w_en * span).tolist())) @ self.mat_ne
-        # one sum per stack: a NaN or inf anywhere makes it non-finite (the entries are bounded)
+        # one sum per stack: a NaN or inf anywhere makes it non-finite (rotations and speeds:
+        # nothing near overflow unless the mechanisation has failed anyway)
         finite = math.isfinite(mats.sum() + v.sum() + self.mat_ne.sum())
         w_ie = self.omega_ie_n()                          # at the new C_e^n (_predict's too)
         w_ib_n = (mat_q.reshape(3, 3, m2) * (th[:, idx] / dt[idx])[None, :, :]).sum(axis=1)
