@@ -625,12 +625,33 @@ def _engine_main(engine, conn) -> None:
             pairs.append(engine.add_block(*block))
             conn.send(engine.last_block_clean)
         engine.resolve_states()
-        conn.send((pairs, engine))
+        conn.send((_phases_only(pairs), engine))
     except BaseException:             # the parent raises it, with this text
         import traceback
         conn.send(traceback.format_exc())
     finally:
         conn.close()
+
+
+class _Phase(NamedTuple):
+    """A state nobody reads, as the replay's publication step sees it: its phase."""
+
+    phase: str
+
+
+def _phases_only(blocks: list) -> list:
+    """The states of every block, each in full only where the worker may make a result of it
+    (its phase or the restart count differs from the state before); the others as _Phase.
+    Pickling 6000 full states and reading them back cost 40 ms of a 0.6 s replay."""
+    out, before = [], (None, None)
+    for pairs in blocks:
+        kept = []
+        for st, restarts in pairs:
+            now = (st.phase, restarts)
+            kept.append((st if now != before else _Phase(st.phase), restarts))
+            before = now
+        out.append(kept)
+    return out
 
 
 class _RecordingProxy:
