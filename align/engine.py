@@ -607,7 +607,7 @@ class AlignmentEngine:
             h_s = math.atan2(mat_nb_s[0, 1], mat_nb_s[1, 1])
             h_r = math.atan2(mat_nb_r[0, 1], mat_nb_r[1, 1])
             diffs.append(math.remainder(h_r - h_s, 2 * math.pi))
-        dh = float(np.median(diffs))
+        dh = _median(diffs)
         # Heading + dh is Rz(-dh) on the left in n; as a rotation vector in i for the strapdown.
         fine.strap.correct(fine.mat_in(fine.t).T @ np.array([0.0, 0.0, -dh]))
         fine.mat_nb = fine.mat_in(fine.t) @ mat_from_quat(fine.strap.q)
@@ -765,6 +765,15 @@ class AlignmentEngine:
         while self._pending:
             self._process_step()
         self.resolve_states()
+
+
+def _median(xs: list[float]) -> float:
+    """np.median of finite floats, bit for bit (even count: (a + b) / 2 of the middle two, as
+    np.mean computes it), without its NaN check, which imports numpy.ma: 13 ms once per
+    alignment, in the replay's engine process where it is on the critical path."""
+    s = sorted(xs)
+    m = len(s) // 2
+    return s[m] if len(s) % 2 else (s[m - 1] + s[m]) / 2
 
 
 def _mat_from_euler_scalar(r, p, h):

@@ -3,6 +3,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from align.engine import AlignmentEngine
 from align.evaluation import EPOCH_NS, make_config
@@ -173,3 +175,10 @@ def test_phase_change_attitudes_only_where_the_phase_changes():
             assert d["roll_deg"] is None
         previous = d["phase"]
     assert any(st.phase == "aligned" and st.roll_deg is not None for st, _ in got)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(-4.0, 4.0, allow_nan=False), min_size=1, max_size=41))
+def test_the_reference_heading_median_is_numpys_bit_for_bit(xs):
+    from align.engine import _median
+    assert _median(xs) == float(np.median(xs))
