@@ -162,6 +162,7 @@ class AlignmentEngine:
         self._last_ref_ns = None
         self._refs: deque[RefSample] = deque()
         self._last_state_phase = None            # add_block: the phase of the last state
+        self._last_state_restarts = None         # add_block: the restart count at it
         self._recent_refs: deque[RefSample] = deque(maxlen=64)
         self._start(None)
 
@@ -323,7 +324,9 @@ class AlignmentEngine:
         states returned so far are completed at the next filter step or by resolve_states().
         Their attitude equals state()'s to rounding (~1e-13 deg). With attitude="phase changes"
         only the states whose phase differs from the state before get one (a result is such a
-        state): for a caller that publishes the states nowhere, the rest is wasted work.
+        state): for a caller that publishes the states nowhere, the rest is wasted work. With
+        attitude="phases" a state of a clean block whose phase and restart count are those of
+        the state before is not made at all: its phase (a str) stands in for it.
         """
         t_ns = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         th = np.asarray(dtheta_s, dtype=float).reshape(len(t_ns), 3)
@@ -352,12 +355,17 @@ class AlignmentEngine:
             if item[0] == "ref":
                 self.add_reference(*item[1:])
                 continue
+            restarts = self.counters["restarts"]
+            if attitude == "phases" and (self.phase, restarts) == (self._last_state_phase,
+                                                                  self._last_state_restarts):
+                states.append((self.phase, restarts))
+                continue
             st = self._state_shell(int(t_ns[fed - 1]) if fed else last_ns0)
             self._fill_step_fields(st)
             if attitude == "all" or st.phase != self._last_state_phase:
                 self._marks.append((self._pending_count + fed - queued, st))
-            self._last_state_phase = st.phase
-            states.append((st, self.counters["restarts"]))
+            self._last_state_phase, self._last_state_restarts = st.phase, restarts
+            states.append((st, restarts))
         if queued < len(t_ns):
             self._append_clean((t, dt, th, dv), queued, len(t_ns), t_ns[-1])
         return states
@@ -415,7 +423,7 @@ class AlignmentEngine:
                 self.restart()
             else:
                 states.append((self.state(), self.counters["restarts"]))
-                self._last_state_phase = states[-1][0].phase
+                self._last_state_phase, self._last_state_restarts = states[-1][0].phase, states[-1][1]
         if done < len(t_ns):
             self.add_imu_batch(t_ns[done:], th[done:], dv[done:])
         return states

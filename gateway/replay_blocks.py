@@ -349,7 +349,7 @@ class BlockReplay:
         w.counters["restarts_requested"] += sum(1 for _k, _r, item in ev if item[0] == "restart")
         # nothing reads the states without --output or --zenoh: their attitude only where a
         # result may be (a phase change); the summary's last state is computed in full
-        attitude = "all" if self.sink.wants_payloads else "phase changes"
+        attitude = "all" if self.sink.wants_payloads else "phases"
         block = (imu_t, imu_th, imu_dv, [(k, item) for k, _r, item in ev], attitude)
         if self.remote is not None:       # its states come back at the end (run)
             self.remote.add_block(block)
@@ -444,7 +444,10 @@ class BlockReplay:
         self._write_ready()
 
     def _emit(self, st, restarts) -> None:
-        """EngineWorker._emit_state and Pipeline._publish_state for one state."""
+        """EngineWorker._emit_state and Pipeline._publish_state for one state (a str: a state
+        nobody reads, as add_block(attitude="phases") gives it: only its phase)."""
+        if isinstance(st, str):
+            st = _Phase(st)
         w, pipe = self.worker, self.pipe
         w.counters["states"] += 1
         pipe.counters["states_published"] += 1
@@ -565,12 +568,22 @@ class _EngineProcess:
     """The engine in a forked process (--speed max, nothing reads the states before the end):
     the blocks go to it as they are made, so decoding and the filter run on two cores. It
     answers each block with whether it was clean (the block length depends on it) and at the
-    end returns every block's (state, restarts) with the engine itself, in one pickle, so that
-    the states the engine still refers to are the ones returned."""
+    end returns every block's states with the engine itself, in one pickle, so that the states
+    the engine still refers to are the ones returned. A thread of ours does the sending: a
+    block is larger than the pipe, and a send waits for the engine to finish the block before.
+    """
+
+    _STOP = object()
 
     def __init__(self, conn, proc):
+        import queue
+        import threading
         self.conn, self.proc = conn, proc
         self.clean = False
+        self.finished = False
+        self.outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.sender = threading.Thread(target=self._send_all, name="replay-engine-sender", daemon=True)
+        self.sender.start()
 
     @classmethod
     def start(cls, engine) -> "_EngineProcess":
@@ -585,19 +598,23 @@ class _EngineProcess:
         theirs.close()
         return cls(ours, proc)
 
+    def _send_all(self) -> None:
+        while (item := self.outbox.get()) is not self._STOP:
+            try:
+                self.conn.send(item)
+            except OSError:               # it ended: the replay's thread reads why
+                return
+
     def add_block(self, block: tuple) -> None:
-        try:
-            self.conn.send(block)
-        except BrokenPipeError:           # it ended: its last word says why
-            while True:
-                self._recv()
+        self.outbox.put(block)
         while self.conn.poll():
             self.clean = self._recv()
 
     def finish(self) -> tuple[list, object]:
-        self.conn.send(None)
+        self.outbox.put(None)             # the engine's end of input
         while isinstance(reply := self._recv(), bool):
             pass
+        self.finished = True
         return reply
 
     def _recv(self):
@@ -610,6 +627,10 @@ class _EngineProcess:
         return reply
 
     def close(self) -> None:
+        if not self.finished and self.proc.is_alive():
+            self.proc.kill()              # a failure here: its sends must not wait for it
+        self.outbox.put(self._STOP)
+        self.sender.join()
         self.conn.close()
         self.proc.join(timeout=5.0)
         if self.proc.is_alive():
@@ -641,14 +662,15 @@ class _Phase(NamedTuple):
 
 def _phases_only(blocks: list) -> list:
     """The states of every block, each in full only where the worker may make a result of it
-    (its phase or the restart count differs from the state before); the others as _Phase.
-    Pickling 6000 full states and reading them back cost 40 ms of a 0.6 s replay."""
+    (its phase or the restart count differs from the state before); the others as their phase
+    (add_block(attitude="phases") makes most of them so already; a block on its general path
+    does not). Pickling 6000 full states and reading them back cost 40 ms of a 0.6 s replay."""
     out, before = [], (None, None)
     for pairs in blocks:
         kept = []
         for st, restarts in pairs:
-            now = (st.phase, restarts)
-            kept.append((st if now != before else _Phase(st.phase), restarts))
+            now = (st if isinstance(st, str) else st.phase, restarts)
+            kept.append((st if now != before else now[0], restarts))
             before = now
         out.append(kept)
     return out

@@ -182,3 +182,35 @@ def test_phase_change_attitudes_only_where_the_phase_changes():
 def test_the_reference_heading_median_is_numpys_bit_for_bit(xs):
     from align.engine import _median
     assert _median(xs) == float(np.median(xs))
+
+
+def test_phases_only_makes_the_states_whose_phase_or_restarts_change():
+    """attitude="phases": a state whose (phase, restarts) is that of the state before comes
+    back as its phase alone; every other one as attitude="phase changes" makes it."""
+    t, th, dv, events = _stream(90.0)
+    ev = _with_states(events, len(t), extra=[(9000, ("restart",))])
+    runs = {}
+    for mode in ("phase changes", "phases"):
+        eng, got, pos = AlignmentEngine(make_config(S85, **CFG)), [], 0
+        for a in range(0, len(t), 700):
+            b = min(a + 700, len(t))
+            mine = []
+            while pos < len(ev) and (ev[pos][0] < b or (b == len(t) and ev[pos][0] <= b)):
+                mine.append((ev[pos][0] - a, ev[pos][1]))
+                pos += 1
+            got += eng.add_block(t[a:b], th[a:b], dv[a:b], mine, attitude=mode)
+        eng.resolve_states()
+        runs[mode] = eng, got
+    (ref_eng, ref), (eng, got) = runs["phase changes"], runs["phases"]
+    assert eng.counters == ref_eng.counters and len(got) == len(ref) and ref_eng.counters["restarts"] == 1
+    before, short = (None, None), 0
+    for (st, r), (want, r_want) in zip(got, ref):
+        assert r == r_want
+        if isinstance(st, str):
+            assert (st, r) == before == (want.phase, r_want)
+            short += 1
+        else:
+            assert st.to_dict() == want.to_dict()
+        before = (want.phase, r_want)
+    assert short > 0.9 * len(got)
+    assert any(not isinstance(st, str) and st.phase == "aligned" and st.roll_deg is not None for st, _ in got)
