@@ -6,7 +6,7 @@
    publications), without an output file (the summary line: the answer; the engine then runs
    in a process of its own, on the second core) and with `--output FILE` (every publication as
    JSONL). Prints the real-time factor (captured seconds / wall seconds) of each run, and the
-   best and the median. Then, in this process, the block replay by stage (CPU seconds of each
+   best and the median. The packages are byte-compiled first, as an installed package is. Then, in this process, the block replay by stage (CPU seconds of each
    gateway.replay_blocks step, the read of the capture separately) and the record-by-record
    replay it stands for (`replay(..., paced_only=True)`, what --speed 1|N runs), for comparison.
    --profile adds a cProfile of the block replay, by module.
@@ -45,6 +45,10 @@ def gateway(*args, **kw):
 
 
 def bench_replay(tmp: Path, minutes: float, runs: int, profile: bool) -> None:
+    # byte-compiled first, as an installed package is (pip compiles on install): with
+    # PYTHONDONTWRITEBYTECODE set, every changed module would be compiled again at each start
+    subprocess.run([sys.executable, "-m", "compileall", "-q", "align", "drivers", "gateway"],
+                   cwd=REPO, check=True, capture_output=True)
     cap = tmp / "sim.mcap"
     t0 = time.perf_counter()
     gateway("simulate", "--out", str(cap), "--duration", str(minutes * 60), "--seed", "3")
