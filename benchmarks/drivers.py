@@ -10,6 +10,8 @@ Run: python3 benchmarks/drivers.py [--scale 0.2]
   read per cycle, as the simulator writes them and a replay feeds them (also with an idle
   ``flush()`` after each read). Both against
   ``pynmea2.parse(check=True)`` on the same sentences (already split into strings for it).
+  And the replay's per-read loop over 6000 such reads (a flush before each, samples paired
+  with their reads) against ``feed_reads`` on the same reads, in us per read.
 - CAN: our assembler (cantools decode + sample assembly) against cantools' own
   ``Database.decode_message`` on the same frames.
 Best of 3 runs each (5 for NMEA), process CPU time (the machine is shared: CPU time moves less
@@ -163,6 +165,53 @@ def bench_nmea(n: int) -> None:
     print(f"{'':<44} per-cycle reads / pynmea2 = {r_cycle / r_cref:.2f}x")
 
 
+def octans_reads(n: int) -> list[bytes]:
+    """n OCTANS cycles (octans_std1, ~124 bytes), one read each, as gateway.simulate writes them."""
+    reads = []
+    for i in range(n):
+        t = i / 10
+        reads.append(encode_cycle(AttitudeSample(
+            roll_deg=3.0 * np.sin(0.7 * t), pitch_deg=1.5 * np.sin(0.4 * t + 1.0),
+            heading_true_deg=(40.0 + 5.0 * np.sin(0.05 * t)) % 360,
+            surge_speed_mps=0.2 * np.sin(0.3 * t), sway_speed_mps=0.1 * np.cos(0.3 * t),
+            heave_speed_mps=0.3 * np.sin(0.9 * t)), "octans_std1"))
+    return reads
+
+
+def bench_feed_reads(n: int) -> None:
+    """The replay's loop over a device's reads (a flush before each read, each sample paired
+    with its read: gateway/pipeline.py DeviceRunner.on_data) against ``feed_reads`` on the
+    same reads (6000: a 10-minute capture at 10 Hz)."""
+    reads = octans_reads(n)
+    data = b"".join(reads)
+    ends = np.cumsum([len(r) for r in reads])
+    flush_before = [True] * n
+
+    def per_read():
+        p = OctansNmeaParser()
+        out, at = [], []
+        for i, r in enumerate(reads):
+            got = p.flush()
+            out += got
+            at += [i - 1] * len(got)
+            got = p.feed(r)
+            out += got
+            at += [i] * len(got)
+        assert len(out) == n - 1
+
+    def bulk():
+        samples, at = OctansNmeaParser().feed_reads(data, ends, flush_before)
+        assert len(samples) == n - 1 and at[-1] == n - 2
+
+    t_loop = best(per_read, 5)
+    row("octans-nmea per-read loop, flush + feed", n, t_loop,
+        f"reads: {t_loop / n * 1e6:.2f} us/read (one cycle a read, flush before each)")
+    t_bulk = best(bulk, 5)
+    row("octans-nmea feed_reads, one cycle a read, flush before each", n, t_bulk,
+        f"reads: {t_bulk / n * 1e6:.2f} us/read (the same reads)")
+    print(f"{'':<44} feed_reads / loop = {t_loop / t_bulk:.2f}x faster per read (target >= 3x)")
+
+
 def bench_stdbin(repeat: int) -> None:
     with open(os.path.join(DATA, "ixblue-stdbin", "log_STDBIN_V3.log"), "rb") as f:
         data = f.read() * repeat
@@ -205,6 +254,7 @@ def main() -> int:
     bench_stim300(int(1_000_000 * s))
     bench_kvh(int(50_000 * s))
     bench_nmea(int(50_000 * s))
+    bench_feed_reads(max(int(6000 * s), 10))
     bench_stdbin(max(1, int(200 * s)))
     bench_can(int(20_000 * s))
     return 0

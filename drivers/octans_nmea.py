@@ -32,6 +32,10 @@ dispatched in one pass, ``_clean_lines``, which hands the rest of the span to th
 framer at the first line that fails a check; long ones: ``clean_lines_np``); a span with any
 doubt, and the bytes around it, go through the general framer (``frame_sentences_py`` /
 ``frame_sentences``), which decides every byte.
+
+``feed_reads`` takes many reads at once (a replay): the same samples, counters and state as
+``flush()`` / ``feed()`` read by read, with the read each sample belongs to; the reads that are
+only clean lines skip ``feed()`` (tests/drivers/test_octans_nmea_feed_reads.py).
 """
 from __future__ import annotations
 
@@ -747,6 +751,198 @@ def _talker_values(is_rot: bool, value: float) -> dict:
     return {"extra": {"rate_of_turn_dpm": value}} if is_rot else {"heading_true_deg": value}
 
 
+# -- many reads at once (feed_reads) ---------------------------------------------------------
+# A replay hands a device's reads over one at a time, each (typically) one whole output cycle
+# after an idle flush. feed_reads takes them all at once: the lines are checked once over the
+# whole data, the reads whose bytes are only clean lines are dispatched without feed(), and
+# runs of reads that are each exactly one cycle of the usual sentences are parsed by one regex
+# per run into the samples' fields. Everything else goes through feed() read by read.
+
+@dataclass
+class _ReadPlan:
+    """Where the reads of ``feed_reads`` fall on the lines of their data (``_plan_reads``).
+
+    A line is the bytes up to and including a CR LF (from the start or the previous CR LF).
+    It is clean when it is one sentence that passes every framing check, '$' first and no other
+    '$', printable, 5 to ``max_line`` bytes before its CR, '*hh' with the XOR of its text: then
+    however the reads cut it, feed() frames it as one OK candidate and its CR LF as separators,
+    and dispatches it in the read that holds its CR. Per read r (bytes ends[r - 1] .. ends[r]):
+    """
+
+    start: np.ndarray       # each line's first byte
+    cr: np.ndarray          # its CR
+    line_at_start: list     # r -> index of the clean line that starts where read r starts, or -1
+    covered: list           # r -> every byte of read r is in a clean line
+    at_line: list           # r -> read r ends where a clean line starts or ends
+    cuts_line: list         # r -> read r ends inside a clean line, after its '$', up to its CR
+                            # (a flush there would cut the line: feed() must decide)
+    at_line_np: np.ndarray  # at_line as an array
+    flush: np.ndarray       # r -> a flush before read r (r == n: False)
+
+
+def _plan_reads(data: bytes, ends: np.ndarray, flush: list, max_line: int) -> _ReadPlan:
+    """The lines of ``data`` and how the reads ending at ``ends`` fall on them (numpy, once)."""
+    flush_np = np.zeros(len(flush) + 1, bool)
+    flush_np[:-1] = flush
+    arr = np.frombuffer(data, np.uint8)
+    cr = np.flatnonzero(arr == 13)
+    cr = cr[arr[np.minimum(cr + 1, arr.size - 1)] == 10] if cr.size else cr
+    if cr.size and cr[-1] == arr.size - 1:
+        cr = cr[:-1]                                  # a CR last: no LF after it
+    start = np.empty(cr.size, np.int64)
+    start[:1] = 0
+    start[1:] = cr[:-1] + 2
+    end = cr + 2
+    length = cr - start
+    shaped = (length >= 5) & (length <= max_line)
+    # (indices of the lines not so shaped are 0: what they read there is masked out)
+    star, h1, h2 = (np.where(shaped, cr - k, 0) for k in (3, 2, 1))
+    dollar_first = arr[start] == 36       # start <= cr: inside the data
+    shaped &= dollar_first & (arr[star] == 42)
+    # one '$' (first) and no byte outside 0x20-0x7E (so no CR or LF) before the CR. When every
+    # '$' of the lines is a first byte, and the only such bytes are the CR LFs (the usual
+    # case), no line has another; else counts of positions in ranges by binary search.
+    if cr.size and data.count(b"$", 0, int(end[-1])) != int(dollar_first.sum()):
+        dollars = np.flatnonzero(arr == 36)
+        shaped &= np.searchsorted(dollars, cr) - np.searchsorted(dollars, start) == 1
+    if data.translate(None, _PRINTABLE_BYTES) != b"\r\n" * cr.size:
+        bad = np.flatnonzero(~_PRINTABLE[arr])
+        shaped &= np.searchsorted(bad, cr) == np.searchsorted(bad, start)
+    # one XOR per whole line, CR LF included (_LINE_XOR folds in the checksum digits)
+    line_xor = np.bitwise_xor.reduceat(arr[:end[-1]], start) if cr.size else cr
+    clean = shaped & (line_xor == _LINE_XOR[arr[h1], arr[h2]])
+    # per read r: where its end e falls, j the lines ending at or before e (the line after
+    # them holds e, if any)
+    e = np.asarray(ends, np.int64)
+    s = np.concatenate([[0], e[:-1]])
+    if not cr.size:
+        none = np.zeros(e.size, bool)
+        return _ReadPlan(start, cr, [-1] * e.size, (e == s).tolist(), none.tolist(),
+                         none.tolist(), none, flush_np)
+    j = np.searchsorted(end, e, side="right")
+    jc = np.minimum(j, cr.size - 1)
+    inside = (j < cr.size) & clean[jc]               # e in a clean line (at or after its start)
+    jp = np.maximum(j - 1, 0)
+    at_line = (inside & (e == start[jc])) | ((j > 0) & (end[jp] == e) & clean[jp])
+    cuts_line = inside & (e > start[jc]) & (e <= cr[jc])
+    # read r is covered when the lines holding its first and last bytes and all between are
+    # clean: no unclean line among them, by counts of unclean lines
+    unclean = np.concatenate([[0], np.cumsum(~clean)])
+    ks = np.searchsorted(end, s, side="right")      # the line holding byte s
+    kl = np.searchsorted(end, e - 1, side="right")  # the line holding byte e - 1
+    covered = (e == s) | ((kl < cr.size)
+                          & (unclean[np.minimum(kl + 1, cr.size)] == unclean[ks]))
+    ksc = np.minimum(ks, cr.size - 1)
+    line_at_start = np.where((ks < cr.size) & (start[ksc] == s) & clean[ksc], ks, -1)
+    return _ReadPlan(start, cr, line_at_start.tolist(), covered.tolist(), at_line.tolist(),
+                     cuts_line.tolist(), at_line, flush_np)
+
+
+# The sentences a cycle read may be made of on the regex path, in the shape encode_cycle gives
+# them (one group per field): every line this matches is a good sentence for its handler
+# whenever float() takes its numbers and they are in range (``_cycle_builder`` checks that).
+# Anything else (an empty or signed field, more fields, another talker spelling) goes the
+# line-by-line way, which decides as the handlers do.
+_CYCLE_LINE = {
+    "HDT": r"\$[A-OQ-Z][A-Z]HDT,([0-9.]++),T\*..\r\n",
+    "PHTRO": r"\$PHTRO,([0-9.]++),([MP]),([0-9.]++),([TB])\*..\r\n",
+    "PHLIN": r"\$PHLIN,([0-9.+-]++),([0-9.+-]++),([0-9.+-]++)\*..\r\n",
+    "PHSPD": r"\$PHSPD,([0-9.+-]++),([0-9.+-]++),([0-9.+-]++)\*..\r\n",
+    "PHINF": r"\$PHINF,([0-9A-Fa-f]{8})\*..\r\n",
+}
+_CYCLE_FIELDS = {"HDT": ("heading_true_deg",), "PHTRO": ("pitch_deg", "roll_deg"),
+                 "PHLIN": ("surge_m", "sway_m", "heave_m"),
+                 "PHSPD": ("surge_speed_mps", "sway_speed_mps", "heave_speed_mps"),
+                 "PHINF": ()}
+
+
+@functools.lru_cache(maxsize=64)
+def _cycle_patterns(keys: tuple[str, ...]) -> tuple[re.Pattern, re.Pattern] | None:
+    """(one cycle of these sentences in this order, a run of such cycles), or None when the
+    regex path cannot build their samples: a sentence it does not know, one twice, or PHINF
+    before another (its flags must come after the fields of the sentences before it)."""
+    if (len(set(keys)) != len(keys) or any(k not in _CYCLE_LINE for k in keys)
+            or ("PHINF" in keys and keys[-1] != "PHINF")):
+        return None
+    one = "".join(_CYCLE_LINE[k] for k in keys)
+    # the run without groups (every '(' above opens one): only its end is wanted
+    return re.compile(one), re.compile(f"(?:{one.replace('(', '(?:')})*+")
+
+
+class _NotRegular(Exception):
+    """A cycle of the regex path that the handlers would not take as it is."""
+
+
+# The code of one sentence in a cycle builder of _cycle_builder: {a}, {b}, ... are its regex
+# groups, {v} the variable(s) of its fields. The checks are the handlers' for what the regex
+# lets through (number characters that float() may still refuse: ValueError; a range).
+_CYCLE_CODE = {
+    "HDT": """
+        {v0} = float({a})
+        if {v0} >= 360.0:                 # digits and '.' only: never below 0
+            if {v0} > 360.0:
+                raise _NotRegular
+            {v0} = 0.0""",
+    "PHTRO": """
+        {v0} = -float({a}) if {b} == "P" else float({a})
+        {v1} = -float({c}) if {d} == "B" else float({c})
+        if not (-90.0 <= {v0} <= 90.0 and -180.0 <= {v1} <= 180.0):
+            raise _NotRegular""",
+    "PHLIN": """
+        {v0}, {v1}, {v2} = float({a}), float({b}), float({c})""",
+    "PHINF": """
+        info = infos.get({a})             # (status word, flags, invalid)
+        if info is None:
+            values = _phinf_values({a}, product)
+            info = infos[{a}] = (values["extra"]["status_word"], values["flags"],
+                                 values["invalid"])""",
+}
+_CYCLE_CODE["PHSPD"] = _CYCLE_CODE["PHLIN"]
+
+
+@functools.lru_cache(maxsize=64)
+def _cycle_builder(keys: tuple[str, ...]):
+    """A function (groups, product, samples) -> number of invalid samples, that appends to
+    ``samples`` the sample of each cycle of ``keys`` (a tuple of its regex groups each, from
+    ``_cycle_patterns``) as ``_add`` and ``_cycle_sample`` build it: the same fields in the
+    same order ("extra", the fields of the sentences in order, then PHINF's "flags" and
+    "valid"; extra: status_word, sentences). A cycle the handlers would not take as it is
+    raises (ValueError or _NotRegular) with the samples before it appended. Generated from
+    the keys (as ``_sample_maker`` is from the fields), so that a cycle costs one pass of
+    plain statements and one dict display. Needs ``_CLASS_DEFAULTS``."""
+    groups, body, fields = [], [], []
+    for key in keys:
+        width = len(_CYCLE_FIELDS[key]) or 1
+        names = {f"v{f}": f"v{len(body)}_{f}" for f in range(width)}
+        mine = [f"g{len(groups) + f}" for f in range(re.compile(_CYCLE_LINE[key]).groups)]
+        groups += mine
+        body.append(_CYCLE_CODE[key].format(**names, **dict(zip("abcd", mine))))
+        fields += [f"{name!r}: {names[f'v{f}']}" for f, name in enumerate(_CYCLE_FIELDS[key])]
+    extra = '{"status_word": info[0], ' if "PHINF" in keys else "{"
+    tail = ("""
+        if info[1]:
+            cyc["flags"] = info[1]        # a tuple already (as tuple(list) at the emit)
+        if info[2]:
+            cyc["valid"] = False
+            invalid += 1""" if "PHINF" in keys else "")
+    code = f"""
+def build(groups, product, samples, float=float, new=object.__new__, cls=AttitudeSample):
+    infos = {{}}                          # (the defaults: locals, cheaper than globals)
+    invalid = 0
+    append = samples.append
+    for {", ".join(groups)}, in groups:{"".join(body)}
+        cyc = {{"extra": {extra}"sentences": {list(keys)!r}}}, {", ".join(fields)}}}{tail}
+        sample = new(cls)
+        sample.__dict__ = cyc
+        append(sample)
+    return invalid
+"""
+    env = {"AttitudeSample": AttitudeSample, "_NotRegular": _NotRegular,
+           "_phinf_values": _phinf_values}
+    exec(code, env)
+    return env["build"]
+
+
 class OctansNmeaParser:
     """Streaming parser of OCTANS/PHINS NMEA output; emits one AttitudeSample per cycle."""
 
@@ -754,6 +950,9 @@ class OctansNmeaParser:
     # its numpy and regex calls cost about 10 us whatever the size, the line-by-line path
     # about 3 us per sentence. An attribute, so that tests can force either path.
     column_min_bytes = 256
+    # feed_reads takes runs of at least this many clean reads without feed() (see there); an
+    # attribute, so that tests can force either way
+    min_run_reads = 4
 
     def __init__(self, product: str = "octans", cycle_leader: str | None = None,
                  max_line: int = 200):
@@ -1067,6 +1266,259 @@ class OctansNmeaParser:
             else:
                 seen.add(key)
         return bounds
+
+    # -- many reads at once ------------------------------------------------------------------
+    def feed_reads(self, data: bytes, ends, flush_before) -> tuple[list[AttitudeSample],
+                                                                   list[int]]:
+        """n reads at once: read i is ``data[ends[i - 1]:ends[i]]`` (``ends`` non-decreasing,
+        ``ends[-1] == len(data)``), with ``flush()`` called before it where
+        ``flush_before[i]``. Returns (samples, reads): the samples, in order, that the loop
+
+            for i in range(n):
+                if flush_before[i]: out += [(s, i - 1) for s in parser.flush()]
+                out += [(s, i) for s in parser.feed(read_i)]
+
+        gives, and reads[j] the index that loop pairs sample j with: i for a sample of
+        ``feed(read_i)``, i - 1 for one of the flush before read i (-1: the flush before read 0
+        emitted a cycle pending from before this data). The counters and the state left (bytes
+        buffered, pending cycle, lost state) are also the loop's.
+
+        Reads whose bytes are only clean lines (``_ReadPlan``; a flush between them cuts no
+        line) are dispatched line by line without feed(), a flush being a cut in the line
+        stream (``_feed_run``); among them, runs of reads that are each one whole cycle of the
+        usual sentences between two flushes are parsed into their samples by one regex per run
+        (``_cycle_reads``). Every other read goes through feed() itself."""
+        data = bytes(data)
+        flush = [bool(f) for f in flush_before]
+        n = len(flush)
+        ends = np.asarray(ends, np.int64).reshape(-1)
+        if (ends.size != n or (n == 0 and data)
+                or (n and (ends[0] < 0 or ends[-1] != len(data) or (np.diff(ends) < 0).any()))):
+            raise ValueError("ends: one non-decreasing offset per flag, the last len(data)")
+        out: list[AttitudeSample] = []
+        reads: list[int] = []
+        if n == 0:
+            return out, reads
+        plan = _plan_reads(data, ends, flush, self.max_line)
+        offsets = [0] + ends.tolist()
+        i = 0
+        while i < n:
+            if flush[i]:
+                self._flushed(out, reads, i - 1)
+            # a run can start only where feed() would hold nothing back; a short one costs
+            # less through feed() (_feed_run's numpy calls cost about 15 us whatever its size)
+            j = i if self._buf else self._run_end(plan, flush, i)
+            if j - i >= self.min_run_reads:
+                self._feed_run(data, plan, ends, flush, i, j, out, reads)
+                i = j
+                continue
+            got = self.feed(data[offsets[i]:offsets[i + 1]])
+            if got:
+                out += got
+                reads += [i] * len(got)
+            i += 1
+        return out, reads
+
+    def _flushed(self, out: list, reads: list, read: int) -> None:
+        """flush(), its samples given to ``read``."""
+        got = self.flush()
+        if got:
+            out += got
+            reads += [read] * len(got)
+
+    @staticmethod
+    def _run_end(plan: _ReadPlan, flush: list, i: int) -> int:
+        """The end j of the reads i .. j - 1 that ``_feed_run`` can take (i when none): read i
+        starts at a clean line, every byte to the end of read j - 1 is in clean lines and ends
+        at a line boundary (so nothing is left buffered), and no flush between them falls
+        inside a line (it would cut it: a truncated sentence, for feed() to count)."""
+        if plan.line_at_start[i] < 0:
+            return i
+        covered, at_line, cuts_line = plan.covered, plan.at_line, plan.cuts_line
+        n = len(covered)
+        j = best = i
+        while j < n and covered[j] and (j == i or not (flush[j] and cuts_line[j - 1])):
+            if at_line[j]:
+                best = j + 1
+            j += 1
+        return best
+
+    def _feed_run(self, data: bytes, plan: _ReadPlan, ends: np.ndarray, flush: list, i: int,
+                  j: int, out: list, reads: list) -> None:
+        """Reads i .. j - 1 of ``_run_end`` (the flush before read i already done): their clean
+        lines in order, each dispatched as feed() would in the read that holds its CR, the
+        flushes before reads i + 1 .. j - 1 emitting the pending cycle between lines."""
+        s = int(ends[i - 1]) if i else 0
+        e = int(ends[j - 1])
+        self.counters["bytes"] += e - s
+        k0 = plan.line_at_start[i]
+        k1 = int(np.searchsorted(plan.cr, e))        # lines whose CR comes before e
+        text = data[s:e].decode("ascii")             # clean lines: printable ASCII
+
+        def lines(a: int, b: int) -> list[str]:     # the run's lines a .. b - 1, split apart
+            if a >= b:
+                return []
+            return text[int(plan.start[k0 + a]) - s:int(plan.cr[k0 + b - 1]) - s].split("\r\n")
+
+        line_read = np.searchsorted(ends[i:j], plan.cr[k0:k1], side="right") + i
+        # first[r - i]: the first line dispatched by read r or later (first[j - i] == k1 - k0)
+        first = np.searchsorted(line_read, np.arange(i, j + 1))
+        line_read = line_read.tolist()
+        # reads that may be one cycle of the regex path: whole lines, at least one, between two
+        # flushes (the pending cycle is None before, and the flush after emits the cycle)
+        if type(self)._add is OctansNmeaParser._add and _CLASS_DEFAULTS:
+            fl = plan.flush
+            whole = plan.at_line_np[i:j].copy()      # ends at a line boundary
+            whole[1:] &= plan.at_line_np[i:j - 1]    # and starts at one (read i: at a line)
+            starts_cycle = (whole & fl[i:j] & fl[i + 1:j + 1] & (np.diff(first) > 0)).tolist()
+        else:
+            starts_cycle = [False] * (j - i)
+        first = first.tolist()
+        # the regex path takes at most `chunk` reads a call, doubled after each call that took
+        # them all: a read it cannot take (the line-by-line way decides) then wastes no more
+        # regex work than the reads it took before, so the work stays linear in the reads
+        chunk = 16
+        r = i
+        while r < j:
+            if r > i and flush[r]:
+                self._flushed(out, reads, r - 1)
+            if starts_cycle[r - i]:
+                b = self._cycle_reads(text, s, ends, first, lines, starts_cycle, i, r,
+                                      min(j, r + chunk), out, reads)
+                chunk = min(2 * chunk, 4096) if b == r + chunk else 1
+                if b > r:
+                    r = b
+                    continue
+            g = r + 1                                # line by line up to the next such read
+            while g < j and not starts_cycle[g - i]:
+                g += 1
+            pos = first[r - i]
+            for q in range(r + 1, g):
+                if flush[q]:
+                    cut = first[q - i]
+                    self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads)
+                    pos = cut
+                    self._flushed(out, reads, q - 1)
+            cut = first[g - i]
+            self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads)
+            r = g
+
+    def _cycle_reads(self, text: str, s: int, ends: np.ndarray, first: list, lines,
+                     starts_cycle: list, i: int, r: int, j: int, out: list, reads: list) -> int:
+        """The regex path of ``_feed_run``: from read r (to j at most), the reads that are each
+        one cycle of the sentences of read r (``_cycle_patterns``) in their usual shape, with
+        good values. Their samples and counters are those of the cycle rule; returns the read
+        after them (r when read r is not such a cycle)."""
+        m = first[r + 1 - i] - first[r - i]
+        b = r + 1
+        while b < j and starts_cycle[b - i] and first[b + 1 - i] - first[b - i] == m:
+            b += 1
+        keys = []
+        for line in lines(first[r - i], first[r + 1 - i]):
+            fields = line[1:-3].split(",")
+            keys.append((_ROUTES.get(fields[0]) or _route(fields))[0])
+        keys = tuple(keys)
+        patterns = _cycle_patterns(keys)
+        leader = self.cycle_leader
+        if patterns is None or (leader is not None and leader in keys[1:]):
+            return r                              # the rule cuts such a read: not one cycle
+        one, run = patterns
+        pos = (int(ends[r - 1]) if r else 0) - s
+        stop = int(ends[b - 1]) - s
+        # a match is m whole lines from a '$' at a line start: b - r matches over the b - r
+        # reads of m lines each cover them all, one per read; fewer, and the reads that match
+        # are those up to where the run of cycles from pos ends
+        groups = one.findall(text, pos, stop)
+        if len(groups) < b - r:
+            groups = one.findall(text, pos, run.match(text, pos, stop).end())
+        if one.groups == 1:
+            groups = [(g,) for g in groups]
+        samples: list[AttitudeSample] = []
+        try:
+            invalid = _cycle_builder(keys)(groups, self.product, samples)
+        except (ValueError, _NotRegular):     # the cycles before the first odd one
+            invalid = sum(not sample.valid for sample in samples)
+        c = len(samples)
+        if not c:
+            return r
+        k = c * m                                 # good sentences, each followed by CR LF
+        counters = self.counters
+        counters["sentences"] += k
+        counters["separator_bytes"] += 2 * k
+        counters["frames"] += k
+        counters["frame_bytes"] += (int(ends[r + c - 1]) - s - pos) - 2 * k
+        counters["samples"] += c
+        counters["invalid"] += invalid
+        if self._lost:                            # the first good sentence after a loss
+            counters["resyncs"] += 1
+            self._lost = False
+        out += samples
+        reads += range(r, r + c)
+        # as the last emit leaves it (read only while a cycle is pending, but the same state)
+        self._sentences = samples[-1].extra["sentences"]
+        return r + c
+
+    def _dispatch_lines(self, lines: list[str], line_read: list, out: list, reads: list) -> None:
+        """Clean lines of a run ('$' text '*hh', already checked), each dispatched as
+        ``_clean_lines`` does it (the same outcomes, counters and cycles); a sample that line
+        k's arrival emits is given to read ``line_read[k]``."""
+        if not lines:
+            return
+        c = self.counters
+        product, leader = self.product, self.cycle_leader
+        routes = _ROUTES
+        add = self._add
+        inline = type(self)._add is OctansNmeaParser._add    # see _clean_lines
+        lost, cyc = self._lost, self._cycle
+        bad = bad_bytes = 0
+        for k, line in enumerate(lines):
+            fields = line[1:-3].split(",")
+            key, handler, min_fields = routes.get(fields[0]) or _route(fields)
+            if handler is None:
+                c["unknown"] += 1
+                bad += 1                  # not a frame, but its bytes are frame bytes
+                continue
+            try:
+                if len(fields) < min_fields:
+                    raise FieldError("too few fields")
+                values = handler(fields, product)
+            except RangeError:
+                c["out_of_range"] += 1
+            except (FieldError, ValueError):
+                c["field_errors"] += 1
+            else:
+                if lost:
+                    c["resyncs"] += 1
+                    lost = False
+                if inline and cyc is not None:    # _add, spelt out
+                    sentences = self._sentences
+                    if key == leader if leader is not None else key in sentences:
+                        out.append(self._emit_sample())
+                        reads.append(line_read[k])
+                        cyc = self._cycle = {"extra": {}}
+                        self._sentences = [key]
+                    else:
+                        sentences.append(key)
+                    if key in _PLAIN:
+                        cyc.update(values)
+                    else:
+                        _merge(cyc, values)
+                    continue
+                before = len(out)
+                add(key, values, out)
+                reads += [line_read[k]] * (len(out) - before)
+                cyc = self._cycle
+                continue
+            bad += 1                      # a field or range error: dropped
+            bad_bytes += len(line)
+            lost = True
+        self._lost = lost
+        done = len(lines)
+        c["sentences"] += done            # each followed by its CR LF
+        c["separator_bytes"] += 2 * done
+        c["frames"] += done - bad
+        c["frame_bytes"] += sum(map(len, lines)) - bad_bytes
+        c["discarded_bytes"] += bad_bytes
 
     # -- vectorised bulk path ----------------------------------------------------------------
     def feed_arrays(self, data: bytes) -> dict[str, np.ndarray]:
