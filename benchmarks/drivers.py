@@ -200,7 +200,7 @@ def bench_feed_reads(n: int) -> None:
         assert len(out) == n - 1
 
     def bulk():
-        samples, at = OctansNmeaParser().feed_reads(data, ends, flush_before)
+        samples, at, _ = OctansNmeaParser().feed_reads(data, ends, flush_before)
         assert len(samples) == n - 1 and at[-1] == n - 2
 
     t_loop = best(per_read, 5)

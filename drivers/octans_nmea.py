@@ -1269,10 +1269,11 @@ class OctansNmeaParser:
 
     # -- many reads at once ------------------------------------------------------------------
     def feed_reads(self, data: bytes, ends, flush_before) -> tuple[list[AttitudeSample],
-                                                                   list[int]]:
+                                                                   list[int], list[bool]]:
         """n reads at once: read i is ``data[ends[i - 1]:ends[i]]`` (``ends`` non-decreasing,
         ``ends[-1] == len(data)``), with ``flush()`` called before it where
-        ``flush_before[i]``. Returns (samples, reads): the samples, in order, that the loop
+        ``flush_before[i]``. Returns (samples, reads, flushed): the samples, in order, that the
+        loop
 
             for i in range(n):
                 if flush_before[i]: out += [(s, i - 1) for s in parser.flush()]
@@ -1280,8 +1281,10 @@ class OctansNmeaParser:
 
         gives, and reads[j] the index that loop pairs sample j with: i for a sample of
         ``feed(read_i)``, i - 1 for one of the flush before read i (-1: the flush before read 0
-        emitted a cycle pending from before this data). The counters and the state left (bytes
-        buffered, pending cycle, lost state) are also the loop's.
+        emitted a cycle pending from before this data), and flushed[j] whether it came from a
+        flush (then it was emitted while read reads[j] + 1 was handed over: replay needs both,
+        the arrival that stamps the sample and the read it is emitted at). The counters and the
+        state left (bytes buffered, pending cycle, lost state) are also the loop's.
 
         Reads whose bytes are only clean lines (``_ReadPlan``; a flush between them cuts no
         line) are dispatched line by line without feed(), a flush being a cut in the line
@@ -1297,34 +1300,37 @@ class OctansNmeaParser:
             raise ValueError("ends: one non-decreasing offset per flag, the last len(data)")
         out: list[AttitudeSample] = []
         reads: list[int] = []
+        flushed: list[bool] = []
         if n == 0:
-            return out, reads
+            return out, reads, flushed
         plan = _plan_reads(data, ends, flush, self.max_line)
         offsets = [0] + ends.tolist()
         i = 0
         while i < n:
             if flush[i]:
-                self._flushed(out, reads, i - 1)
+                self._flushed(out, reads, flushed, i - 1)
             # a run can start only where feed() would hold nothing back; a short one costs
             # less through feed() (_feed_run's numpy calls cost about 15 us whatever its size)
             j = i if self._buf else self._run_end(plan, flush, i)
             if j - i >= self.min_run_reads:
-                self._feed_run(data, plan, ends, flush, i, j, out, reads)
+                self._feed_run(data, plan, ends, flush, i, j, out, reads, flushed)
                 i = j
                 continue
             got = self.feed(data[offsets[i]:offsets[i + 1]])
             if got:
                 out += got
                 reads += [i] * len(got)
+                flushed += [False] * len(got)
             i += 1
-        return out, reads
+        return out, reads, flushed
 
-    def _flushed(self, out: list, reads: list, read: int) -> None:
+    def _flushed(self, out: list, reads: list, flushed: list, read: int) -> None:
         """flush(), its samples given to ``read``."""
         got = self.flush()
         if got:
             out += got
             reads += [read] * len(got)
+            flushed += [True] * len(got)
 
     @staticmethod
     def _run_end(plan: _ReadPlan, flush: list, i: int) -> int:
@@ -1344,7 +1350,7 @@ class OctansNmeaParser:
         return best
 
     def _feed_run(self, data: bytes, plan: _ReadPlan, ends: np.ndarray, flush: list, i: int,
-                  j: int, out: list, reads: list) -> None:
+                  j: int, out: list, reads: list, flushed: list) -> None:
         """Reads i .. j - 1 of ``_run_end`` (the flush before read i already done): their clean
         lines in order, each dispatched as feed() would in the read that holds its CR, the
         flushes before reads i + 1 .. j - 1 emitting the pending cycle between lines."""
@@ -1381,10 +1387,10 @@ class OctansNmeaParser:
         r = i
         while r < j:
             if r > i and flush[r]:
-                self._flushed(out, reads, r - 1)
+                self._flushed(out, reads, flushed, r - 1)
             if starts_cycle[r - i]:
                 b = self._cycle_reads(text, s, ends, first, lines, starts_cycle, i, r,
-                                      min(j, r + chunk), out, reads)
+                                      min(j, r + chunk), out, reads, flushed)
                 chunk = min(2 * chunk, 4096) if b == r + chunk else 1
                 if b > r:
                     r = b
@@ -1396,15 +1402,16 @@ class OctansNmeaParser:
             for q in range(r + 1, g):
                 if flush[q]:
                     cut = first[q - i]
-                    self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads)
+                    self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads, flushed)
                     pos = cut
-                    self._flushed(out, reads, q - 1)
+                    self._flushed(out, reads, flushed, q - 1)
             cut = first[g - i]
-            self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads)
+            self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads, flushed)
             r = g
 
     def _cycle_reads(self, text: str, s: int, ends: np.ndarray, first: list, lines,
-                     starts_cycle: list, i: int, r: int, j: int, out: list, reads: list) -> int:
+                     starts_cycle: list, i: int, r: int, j: int, out: list, reads: list,
+                     flushed: list) -> int:
         """The regex path of ``_feed_run``: from read r (to j at most), the reads that are each
         one cycle of the sentences of read r (``_cycle_patterns``) in their usual shape, with
         good values. Their samples and counters are those of the cycle rule; returns the read
@@ -1454,11 +1461,13 @@ class OctansNmeaParser:
             self._lost = False
         out += samples
         reads += range(r, r + c)
+        flushed += [True] * c             # each read's cycle: closed by the flush after it
         # as the last emit leaves it (read only while a cycle is pending, but the same state)
         self._sentences = samples[-1].extra["sentences"]
         return r + c
 
-    def _dispatch_lines(self, lines: list[str], line_read: list, out: list, reads: list) -> None:
+    def _dispatch_lines(self, lines: list[str], line_read: list, out: list, reads: list,
+                        flushed: list) -> None:
         """Clean lines of a run ('$' text '*hh', already checked), each dispatched as
         ``_clean_lines`` does it (the same outcomes, counters and cycles); a sample that line
         k's arrival emits is given to read ``line_read[k]``."""
@@ -1495,6 +1504,7 @@ class OctansNmeaParser:
                     if key == leader if leader is not None else key in sentences:
                         out.append(self._emit_sample())
                         reads.append(line_read[k])
+                        flushed.append(False)
                         cyc = self._cycle = {"extra": {}}
                         self._sentences = [key]
                     else:
@@ -1507,6 +1517,7 @@ class OctansNmeaParser:
                 before = len(out)
                 add(key, values, out)
                 reads += [line_read[k]] * (len(out) - before)
+                flushed += [False] * (len(out) - before)
                 cyc = self._cycle
                 continue
             bad += 1                      # a field or range error: dropped

@@ -30,17 +30,19 @@ STATUS = (0, 0x10, 0x20, 0x7, 0x1, 0x04000000, 0x20000000, 0x80000000, 0x0080000
 
 def loop(parser, data, ends, flush_before):
     """The per-read loop feed_reads stands for."""
-    out, reads, prev = [], [], 0
+    out, reads, flushed, prev = [], [], [], 0
     for i, end in enumerate(ends):
         if flush_before[i]:
             got = parser.flush()
             out += got
             reads += [i - 1] * len(got)
+            flushed += [True] * len(got)
         got = parser.feed(data[prev:end])
         out += got
         reads += [i] * len(got)
+        flushed += [False] * len(got)
         prev = end
-    return out, reads
+    return out, reads, flushed
 
 
 def fields(samples):
@@ -56,12 +58,12 @@ def assert_same_as_loop(data, ends, flush_before, before=b"", after=b"", parser=
     bulk, slow = make(**config), make(**config)
     bulk.min_run_reads = min_run_reads
     assert bulk.feed(before) == slow.feed(before)
-    got, got_reads = bulk.feed_reads(data, ends, flush_before)
-    want, want_reads = loop(slow, data, list(ends), list(flush_before))
+    got, got_reads, got_flushed = bulk.feed_reads(data, ends, flush_before)
+    want, want_reads, want_flushed = loop(slow, data, list(ends), list(flush_before))
     assert got == want
     assert repr(got) == repr(want)
     assert fields(got) == fields(want)
-    assert got_reads == want_reads
+    assert got_reads == want_reads and got_flushed == want_flushed
     assert bulk.counters == slow.counters
     assert (bulk._buf, bulk._lost, bulk._cycle, bulk._sentences) == \
         (slow._buf, slow._lost, slow._cycle, slow._sentences)
@@ -113,7 +115,7 @@ def test_typical_reads_take_the_regex_path_not_feed(product, monkeypatch):
         return real_feed(self, chunk)
 
     monkeypatch.setattr(OctansNmeaParser, "feed", feed)
-    samples, reads = OctansNmeaParser(product=product).feed_reads(data, ends, flush)
+    samples, reads, flushed = OctansNmeaParser(product=product).feed_reads(data, ends, flush)
     assert fed == []
     monkeypatch.undo()
     assert_same_as_loop(data, ends, flush, product=product)
@@ -143,7 +145,7 @@ def test_the_state_before_carries_in(before, flush0):
 
 
 def test_no_reads_and_empty_reads():
-    assert OctansNmeaParser().feed_reads(b"", [], []) == ([], [])
+    assert OctansNmeaParser().feed_reads(b"", [], []) == ([], [], [])
     data, ends, _ = typical(10)
     ends = np.repeat(ends, 3)              # every read followed by two empty ones
     assert_same_as_loop(data, ends, [True] * len(ends))
