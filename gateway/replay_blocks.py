@@ -24,6 +24,7 @@ vectorised propagation rounds differently). Two block replays are byte-identical
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import sys
@@ -37,6 +38,8 @@ import numpy as np
 from gateway.capture import RawArrays
 from gateway.pipeline import SCHEMA_IMU, imu_payload
 from gateway.sdnotify import sd_notify
+
+log = logging.getLogger(__name__)
 
 
 def arrays_from_records(records, pack_can) -> RawArrays:
@@ -358,8 +361,9 @@ class BlockReplay:
         self._publish(ev, self.engine.add_block(*block))
 
     def _other_devices(self, a: int, b: int) -> list:
-        """Records of devices without a bulk decode, read by read through their runner, as
-        live; returns their engine items as (record, item)."""
+        """Records of devices without a bulk decode: a parser with ``feed_reads`` (the OCTANS
+        NMEA driver) gets the block's reads at once, the others read by read through their
+        runner, as live; returns their engine items as (record, item), in record order."""
         pipe = self.pipe
         dev = self.dev[a:b]
         recs = np.arange(a, b) if not self.bulk else np.flatnonzero(~np.isin(dev, list(self.bulk))) + a
@@ -367,6 +371,14 @@ class BlockReplay:
         items: list = []
         pipe.zio = proxy
         try:
+            # (not np.unique: it imports numpy.ma, 12 ms of start-up)
+            present = np.flatnonzero(np.bincount(self.dev[recs])).tolist() if len(recs) else []
+            at_once = [d for d in present if self._reads_at_once(d)]
+            if at_once:
+                mine = np.isin(self.dev[recs], at_once)
+                for d in at_once:
+                    self._feed_reads(self.runners[d], recs[self.dev[recs] == d], proxy, items)
+                recs = recs[~mine]
             data, start, end, runners = self.data, self.start, self.end, self.runners
             for r, t, dev, ns in zip(recs.tolist(), self.t_s[recs].tolist(), self.dev[recs].tolist(),
                                      self.log_ns[recs].tolist()):
@@ -379,7 +391,51 @@ class BlockReplay:
         finally:
             pipe.collect = None
             pipe.zio = self.queue
+        if at_once:
+            items.sort(key=itemgetter(0))         # stable: a record's items keep their order
         return items
+
+    def _reads_at_once(self, d: int) -> bool:
+        """Whether device d's reads can go to its parser's feed_reads: DeviceRunner.on_data
+        then does nothing else per read (a replay records nothing, its time is not scaled)."""
+        pipe = self.pipe
+        return (hasattr(self.runners[d].parser, "feed_reads") and pipe.recorder is None
+                and pipe.time_scale == 1.0)
+
+    def _feed_reads(self, runner, recs: np.ndarray, proxy, items: list) -> None:
+        """DeviceRunner.on_data for each of the reads ``recs``, at once: the quiet gaps that
+        flush the parser before a read (its _replay_idle_flush) from the recorded times, one
+        feed_reads call, then each sample stamped as on_data stamps it (with the arrival of its
+        read, for a flushed one the read before) and taken at the read it is emitted at."""
+        pipe = self.pipe
+        arrival = self.log_ns[recs]
+        idle = runner._idle_flush_s
+        last = runner._last_arrival_ns
+        if idle is None:
+            flush = np.zeros(len(recs), bool)
+        else:
+            before = np.concatenate([[arrival[0] if last is None else last], arrival[:-1]])
+            flush = arrival - before > idle * 1e9
+            if last is None:
+                flush[0] = False
+        starts, ends = self.start_at[recs], self.end_at[recs]
+        data = b"".join([self.data[lo:hi] for lo, hi in zip(starts.tolist(), ends.tolist())])
+        try:
+            samples, reads, flushed = runner.parser.feed_reads(data, np.cumsum(ends - starts), flush)
+        except Exception:   # drivers must not raise; as DeviceRunner._run_parser: count, go on
+            runner.counters["parser_errors"] += 1
+            log.exception("device %s: parser raised", runner.dev.name)
+            samples, reads, flushed = [], [], []
+        arrival_l, recs_l, t_l = arrival.tolist(), recs.tolist(), self.t_s[recs].tolist()
+        for s, i, by_flush in zip(samples, reads, flushed):
+            at = i + 1 if by_flush else i             # the read being handed over
+            self.data_time["s"] = t_l[at]
+            pipe.collect = collected = []
+            proxy.record = recs_l[at]
+            runner._sample(s, arrival_l[i] if i >= 0 else last)
+            for item in collected:
+                items.append((recs_l[at], item))
+        runner._last_arrival_ns = arrival_l[-1]
 
     def _engine_input(self, bulk: list, others: list):
         """IMU samples as arrays in record order, with their records, and the other engine items
