@@ -319,3 +319,36 @@ def test_state_marks_by_binary_search_decline_records_out_of_time_order():
     clock, imu, last_of = [0.0, 0.5, 0.3, 0.9], [10 ** 9, 2 * 10 ** 9, 3 * 10 ** 9], [1, 1, 2, 3]
     assert _state_marks_sorted(0.1, np.array(clock), np.array(imu), np.array(last_of),
                                (None, None, 0.0)) is None
+
+
+def test_octans_reads_split_and_damaged_give_the_same_lines(tmp_path):
+    """The OCTANS reads of a block go to feed_reads at once: reads cut inside a sentence (no
+    quiet gap between the parts: no flush there), garbage and a flipped byte in some, and a
+    long silence (a flush with nothing pending) give the paced replay's lines and summary."""
+    import random
+    src = tmp_path / "src.mcap"
+    simulate(str(src), duration_s=30.0, seed=12, coarse_s=12.0, fine_s=60.0)
+    cap = capture.read_capture(src)
+    rng = random.Random(5)
+    path = tmp_path / "octans.mcap"
+    with capture.CaptureWriter(path, config_toml=cap.config_toml) as w:
+        for k, rec in enumerate(cap.records()):
+            data, t = rec.payload, rec.log_time_ns
+            if rec.device != "octans":
+                w.add_serial(rec.device, rec.driver, data, t)
+                continue
+            if k % 7 == 0:
+                data = b"\x00garbage$GP" + data
+            if k % 11 == 0:
+                i = rng.randrange(len(data))
+                data = data[:i] + bytes([data[i] ^ 0x20]) + data[i + 1:]
+            if 150 <= k % 400 < 160:
+                continue                                  # a silence of ~1 s
+            cut = rng.randrange(1, len(data))
+            w.add_serial(rec.device, rec.driver, data[:cut], t - 2_000_000)
+            w.add_serial(rec.device, rec.driver, data[cut:], t)
+    lines = _assert_equivalent(*_both(path))
+    health = [x["payload"] for x in lines if x["key"].endswith("/health")][-1]
+    parser = health["devices"]["octans"]["parser"]
+    assert parser["checksum_errors"] > 0 and parser["resyncs"] > 0
+    _assert_same_summary(*_quiet_both(path))
