@@ -23,6 +23,7 @@ vectorised propagation rounds differently). Two block replays are byte-identical
 """
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -165,6 +166,9 @@ class BlockReplay:
         saved_zio, pipe.zio = pipe.zio, self.queue
         # nothing reads the states until the end: the engine can run on the second core
         self.remote = _EngineProcess.start(self.engine) if self._engine_apart() else None
+        # a full collection walks every object of the process (modules, engine, parsers:
+        # ~10 ms each time); those that exist now are left out of it until the end
+        gc.freeze()
         self.deferred = []                # (events, sensor publications) of each block sent
         try:
             a = 0
@@ -187,6 +191,7 @@ class BlockReplay:
             self._write_ready()
             data_time["s"] = float(self.t_s[-1])       # the replay ends at its last record
         finally:
+            gc.unfreeze()
             pipe.zio, pipe.collect = saved_zio, None
             if self.remote is not None:
                 self.remote.close()
@@ -696,6 +701,7 @@ class _EngineProcess:
 
 def _engine_main(engine, conn) -> None:
     """The engine process: add_block for each block until None, then everything back."""
+    gc.freeze()                       # the parent's objects: never scanned (nor copied) here
     try:
         pairs = []
         while (block := conn.recv()) is not None:
