@@ -27,9 +27,9 @@ Read paths of ``feed`` (same samples and counters whichever is taken, for any ch
 tests/drivers/test_octans_nmea_equivalence.py and test_octans_nmea_speedpaths.py): the span of
 whole lines of a read, from its first '$' to its last CR LF, is checked for clean lines; a clean
 span of HDT and ROT lines of ``column_min_bytes`` or more is parsed as columns and its cycles
-built from them (``talker_columns``), another clean span line by line (short spans: checked and
-dispatched in one pass, ``_clean_lines``, which hands the rest of the span to the general
-framer at the first line that fails a check; long ones: ``clean_lines_np``); a span with any
+built from them (``talker_columns``), another clean span line by line (short spans:
+``_clean_lines`` checks the lines up to the first that fails, dispatches those, and hands the
+rest of the span to the general framer; long ones: ``clean_lines_np``); a span with any
 doubt, and the bytes around it, go through the general framer (``frame_sentences_py`` /
 ``frame_sentences``), which decides every byte.
 
@@ -672,7 +672,7 @@ def clean_lines_np(span: bytes, max_line: int):
     """For a long span (_prefix_xor grows as n log n): (uint8 array, index of each line's '$',
     index of its CR) when every line of ``span`` ('$' ... CR LF) is a sentence that passes
     every framing check of ``frame_sentences`` (so each is one OK candidate), else None. Short
-    spans are checked line by line as they are dispatched (``OctansNmeaParser._clean_lines``)."""
+    spans are checked line by line (``OctansNmeaParser._clean_lines``)."""
     k = span.count(b"\r\n")
     if not _only_lines(span, k):
         return None
@@ -1087,19 +1087,12 @@ class OctansNmeaParser:
         """The lines ('$' text '*hh', no CR LF) of a short span that passed ``_only_lines``,
         each checked (5 to ``max_line`` long, '*hh' with the XOR of the text; ``xor``: the
         span's ``_prefix_xor``), so that it is one OK candidate of ``frame_sentences``, and
-        dispatched as ``_dispatch`` and ``_add`` do, inlined: the same outcome, counters and
-        cycles, about a quarter cheaper a read (the common case of the short reads a replay or a
-        live port gives). It stops at the first line that fails a check (the general framer
-        decides from there) and returns the index in the span where it stopped."""
-        c = self.counters
-        product, leader, max_line = self.product, self.cycle_leader, self.max_line
-        routes, hex_pair = _ROUTES, _HEX_PAIR
-        add = self._add
-        # every good sentence goes through _add, the hook a subclass may watch: the inline
-        # copy of it (when a cycle is pending) only when it is this class's own
-        inline = type(self)._add is OctansNmeaParser._add
-        lost, cyc = self._lost, self._cycle
-        pos = bad = bad_bytes = 0
+        dispatched (``_dispatch_lines``: as ``_dispatch`` and ``_add`` do, inlined, about a
+        quarter cheaper a read: the common case of the short reads a replay or a live port
+        gives). It stops at the first line that fails a check (the general framer decides from
+        there) and returns the index in the span where it stopped."""
+        max_line, hex_pair = self.max_line, _HEX_PAIR
+        pos = 0
         for done, line in enumerate(lines):
             n = len(line)
             # the text between '$' and '*' is xor[pos + 1 .. pos + n - 4]
@@ -1107,51 +1100,9 @@ class OctansNmeaParser:
                     or hex_pair.get(line[-2:]) != xor[pos + n - 4] ^ xor[pos]):
                 break
             pos += n + 2
-            fields = line[1:-3].split(",")
-            key, handler, min_fields = routes.get(fields[0]) or _route(fields)
-            if handler is None:
-                c["unknown"] += 1
-                bad += 1                  # not a frame, but its bytes are frame bytes
-                continue
-            try:
-                if len(fields) < min_fields:
-                    raise FieldError("too few fields")
-                values = handler(fields, product)
-            except RangeError:
-                c["out_of_range"] += 1
-            except (FieldError, ValueError):
-                c["field_errors"] += 1
-            else:
-                if lost:
-                    c["resyncs"] += 1
-                    lost = False
-                if inline and cyc is not None:    # _add, spelt out
-                    sentences = self._sentences
-                    if key == leader if leader is not None else key in sentences:
-                        out.append(self._emit_sample())
-                        cyc = self._cycle = {"extra": {}}
-                        self._sentences = [key]
-                    else:
-                        sentences.append(key)
-                    if key in _PLAIN:
-                        cyc.update(values)
-                    else:
-                        _merge(cyc, values)
-                    continue
-                add(key, values, out)
-                cyc = self._cycle
-                continue
-            bad += 1                      # a field or range error: dropped
-            bad_bytes += n
-            lost = True
         else:
             done = len(lines)
-        self._lost = lost
-        c["sentences"] += done            # each followed by its CR LF
-        c["separator_bytes"] += 2 * done
-        c["frames"] += done - bad
-        c["frame_bytes"] += pos - 2 * done - bad_bytes
-        c["discarded_bytes"] += bad_bytes
+        self._dispatch_lines(lines[:done] if done < len(lines) else lines, out)
         return pos
 
     def _dispatch(self, text: str, nbytes: int, out: list) -> None:
@@ -1402,12 +1353,20 @@ class OctansNmeaParser:
             for q in range(r + 1, g):
                 if flush[q]:
                     cut = first[q - i]
-                    self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads, flushed)
+                    self._run_lines(lines(pos, cut), line_read[pos:cut], out, reads, flushed)
                     pos = cut
                     self._flushed(out, reads, flushed, q - 1)
             cut = first[g - i]
-            self._dispatch_lines(lines(pos, cut), line_read[pos:cut], out, reads, flushed)
+            self._run_lines(lines(pos, cut), line_read[pos:cut], out, reads, flushed)
             r = g
+
+    def _run_lines(self, lines: list[str], line_read: list, out: list, reads: list,
+                   flushed: list) -> None:
+        """``_dispatch_lines`` in a run: a sample that line k emits goes to read line_read[k]."""
+        at: list[int] = []
+        self._dispatch_lines(lines, out, at)
+        reads += [line_read[k] for k in at]
+        flushed += [False] * len(at)
 
     def _cycle_reads(self, text: str, s: int, ends: np.ndarray, first: list, lines,
                      starts_cycle: list, i: int, r: int, j: int, out: list, reads: list,
@@ -1466,18 +1425,20 @@ class OctansNmeaParser:
         self._sentences = samples[-1].extra["sentences"]
         return r + c
 
-    def _dispatch_lines(self, lines: list[str], line_read: list, out: list, reads: list,
-                        flushed: list) -> None:
-        """Clean lines of a run ('$' text '*hh', already checked), each dispatched as
-        ``_clean_lines`` does it (the same outcomes, counters and cycles); a sample that line
-        k's arrival emits is given to read ``line_read[k]``."""
+    def _dispatch_lines(self, lines: list[str], out: list, emitted_at: list | None = None) -> None:
+        """Clean lines ('$' text '*hh', already checked: each one OK candidate of
+        ``frame_sentences``), each dispatched as ``_dispatch`` and ``_add`` do, inlined: the
+        same outcomes, counters and cycles. With ``emitted_at``, the index of the line whose
+        arrival emitted each new sample is appended to it (feed_reads gives it to its read)."""
         if not lines:
             return
         c = self.counters
         product, leader = self.product, self.cycle_leader
         routes = _ROUTES
         add = self._add
-        inline = type(self)._add is OctansNmeaParser._add    # see _clean_lines
+        # every good sentence goes through _add, the hook a subclass may watch: the inline
+        # copy of it (when a cycle is pending) only when it is this class's own
+        inline = type(self)._add is OctansNmeaParser._add
         lost, cyc = self._lost, self._cycle
         bad = bad_bytes = 0
         for k, line in enumerate(lines):
@@ -1503,8 +1464,8 @@ class OctansNmeaParser:
                     sentences = self._sentences
                     if key == leader if leader is not None else key in sentences:
                         out.append(self._emit_sample())
-                        reads.append(line_read[k])
-                        flushed.append(False)
+                        if emitted_at is not None:
+                            emitted_at.append(k)
                         cyc = self._cycle = {"extra": {}}
                         self._sentences = [key]
                     else:
@@ -1516,8 +1477,8 @@ class OctansNmeaParser:
                     continue
                 before = len(out)
                 add(key, values, out)
-                reads += [line_read[k]] * (len(out) - before)
-                flushed += [False] * (len(out) - before)
+                if emitted_at is not None:
+                    emitted_at += [k] * (len(out) - before)
                 cyc = self._cycle
                 continue
             bad += 1                      # a field or range error: dropped
