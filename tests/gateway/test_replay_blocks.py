@@ -207,6 +207,11 @@ def test_rotated_pieces_replay_as_one_stream_in_blocks(tmp_path):
     ref, ours = _both(base)
     _assert_equivalent(ref, ours)
     assert ours[0]["records"] == sum(1 for _ in cap.records())
+    # without a consumer: an engine process per piece, its engine taken back after each
+    quiet = replay(str(base))
+    for key in ("records", "publications", "engine", "truncated"):
+        assert quiet[key] == ref[0][key], key
+    assert _close(quiet["state"], ref[0]["state"])
 
 
 # ---------------------------------------------------------------- without a consumer
