@@ -250,14 +250,18 @@ class BlockReplay:
             recs = np.flatnonzero(self.dev == i)
             if len(recs) == 0:
                 continue
-            start, end = self.start_at[recs], self.end_at[recs]
-            # its reads lie back to back between the other devices' ones: one slice per run
-            cut = np.flatnonzero(start[1:] != end[:-1]) + 1
-            runs = zip(start[np.concatenate([[0], cut])].tolist(), end[np.append(cut - 1, -1)].tolist())
-            data = b"".join([self.data[lo:hi] for lo, hi in runs])
-            ends = np.cumsum(end - start, dtype=np.int64)
+            data, ends = self._bytes_of(recs)
             offset = runner.parser.counters["bytes"] - runner.parser.buffered
             self.bulk[i] = _BulkDevice(runner, recs, data, ends, offset)
+
+    def _bytes_of(self, recs: np.ndarray) -> tuple[bytes, np.ndarray]:
+        """The bytes of the records ``recs`` back to back, and where each ends in them. A
+        device's reads often lie back to back between the other devices' ones: one slice per
+        such run."""
+        start, end = self.start_at[recs], self.end_at[recs]
+        cut = np.flatnonzero(start[1:] != end[:-1]) + 1
+        runs = zip(start[np.concatenate([[0], cut])].tolist(), end[np.append(cut - 1, -1)].tolist())
+        return b"".join([self.data[lo:hi] for lo, hi in runs]), np.cumsum(end - start, dtype=np.int64)
 
     def _bulk_imu(self, dev: _BulkDevice, a: int, b: int):
         """The bulk IMU's reads among records [a, b), decoded at once, each sample stamped with
@@ -423,10 +427,9 @@ class BlockReplay:
             flush = arrival - before > idle * 1e9
             if last is None:
                 flush[0] = False
-        starts, ends = self.start_at[recs], self.end_at[recs]
-        data = b"".join([self.data[lo:hi] for lo, hi in zip(starts.tolist(), ends.tolist())])
+        data, ends = self._bytes_of(recs)
         try:
-            samples, reads, flushed = runner.parser.feed_reads(data, np.cumsum(ends - starts), flush)
+            samples, reads, flushed = runner.parser.feed_reads(data, ends, flush)
         except Exception:   # drivers must not raise; as DeviceRunner._run_parser: count, go on
             runner.counters["parser_errors"] += 1
             log.exception("device %s: parser raised", runner.dev.name)
